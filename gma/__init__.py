@@ -1,0 +1,10 @@
+"""gma: Granular Micromechanics Approach for transversely isotropic packings,
+and the tools that connect it to discrete simulations (YADE and the in-house
+engine ``gma.pma``).
+
+``gma`` never imports YADE. The modules that YADE's own Python imports
+(``gma.scene``, ``gma.record``, ``gma.hertz``, ``gma.conventions``) use the
+standard library and numpy alone.
+"""
+
+__version__ = "0.1.0"
