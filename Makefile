@@ -1,0 +1,78 @@
+# The harness's entry points.  `make help` lists them.
+SCENE   ?= small
+ENGINE  ?= yade
+THREADS ?=
+PYTHON  := .venv/bin/python
+RUN     := runs/$(SCENE)
+SUDO    := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
+YADE    := yade
+# Set-up is recorded in stamp files so that it runs once per machine state.
+VENV_STAMP := .venv/.installed
+YADE_STAMP := .venv/.yade-checked
+
+.PHONY: help setup setup-python setup-yade packing compact fit report study bench test \
+        test-fast clean clean-runs
+.DELETE_ON_ERROR:
+
+help:
+	@echo "make report  [SCENE=small]           compact (both engines) -> fit -> report"
+	@echo "make compact [SCENE=small] [ENGINE=yade|pma] [THREADS=n]"
+	@echo "make fit     [SCENE=small] [ENGINE=yade|pma]"
+	@echo "make study   [SCENE=small]           what accuracy costs in time"
+	@echo "make bench                           speed figures (printed and CSV)"
+	@echo "make test                            the whole test suite (what CI runs)"
+	@echo "make packing [SCENE=small]           the initial packing runs/<scene>/packing.npz"
+	@echo "make setup                           venv from pyproject.toml, Debian's yade if missing"
+	@echo "make clean | clean-runs              build files | also every run record"
+
+setup: setup-python setup-yade
+
+setup-python: $(VENV_STAMP)
+$(VENV_STAMP): pyproject.toml
+	@test -x $(PYTHON) || { echo "setup: creating .venv"; python3 -m venv .venv; }
+	@echo "setup: installing the pinned Python dependencies into .venv"
+	@$(PYTHON) -m pip install --quiet --disable-pip-version-check -e ".[test]"
+	@touch $@
+
+setup-yade: $(YADE_STAMP)
+$(YADE_STAMP): | $(VENV_STAMP)
+	@if command -v $(YADE) >/dev/null 2>&1; then \
+	  echo "setup: yade found at $$(command -v $(YADE))"; \
+	else \
+	  echo "setup: yade missing; installing Debian's yade (about a minute)"; \
+	  $(SUDO) apt-get update -qq && \
+	  DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq yade >/dev/null && \
+	  echo "setup: installed $$(command -v $(YADE))"; \
+	fi
+	@touch $@
+
+packing: $(RUN)/packing.npz
+$(RUN)/packing.npz: scenes/$(SCENE).toml | $(VENV_STAMP)
+	$(PYTHON) -m gma packing $(SCENE) --out $@ --force
+
+# A finished engine run leaves runs/<scene>/<engine>/complete; an interrupted
+# one resumes from its last complete step when the target runs again.
+compact: $(RUN)/$(ENGINE)/complete
+$(RUN)/yade/complete: scenes/$(SCENE).toml $(RUN)/packing.npz | $(YADE_STAMP)
+	$(YADE) -n -x $(if $(THREADS),-j$(THREADS)) yade_scripts/compact.py \
+	  --scene scenes/$(SCENE).toml --packing $(RUN)/packing.npz --out $(RUN)/yade \
+	  $(if $(THREADS),--threads $(THREADS))
+$(RUN)/pma/complete: scenes/$(SCENE).toml $(RUN)/packing.npz | $(VENV_STAMP)
+	$(PYTHON) -m gma.pma compact scenes/$(SCENE).toml --packing $(RUN)/packing.npz --out $(RUN)/pma
+
+fit: $(RUN)/$(ENGINE)/fit.csv
+$(RUN)/%/fit.csv: $(RUN)/%/complete | $(VENV_STAMP)
+	$(PYTHON) -m gma fit $(RUN)/$*
+
+test: setup
+	$(PYTHON) -m pytest -q
+
+test-fast: setup-python
+	$(PYTHON) -m pytest -q -m "not slow and not yade"
+
+clean:
+	rm -rf build *.egg-info .pytest_cache .hypothesis
+	find . -name __pycache__ -type d -prune -exec rm -rf {} +
+
+clean-runs: clean
+	rm -rf runs reports

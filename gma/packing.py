@@ -1,0 +1,169 @@
+"""The one initial packing both engines start from.
+
+Monodisperse spheres at exactly the scene's relative density in the box
+``scene.box0`` (the box is sized for the density, so the density is exact by
+construction), with no overlap between spheres or with the walls.
+
+Method (``quench``): uniform random centres (seeded), then minimisation of a
+soft-sphere penalty 1/2 sum (2R' - d)_+^2 + 1/2 sum (R' - h)_+^2 over pairs and
+walls with radii inflated to R' = R (1 + gap), by L-BFGS on a Verlet
+neighbour list.  The minimisation stops once every inflated overlap is below
+gap R / 2, which leaves a true minimum gap of at least gap R between spheres
+and gap R / 2 to the walls.  Below the jamming density of the walled box this
+always succeeds; above it the penalty has no zero and ``PackingError`` says so.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import minimize
+from scipy.spatial import cKDTree
+
+
+class PackingError(RuntimeError):
+    """The requested packing could not be built (density too high for the box)."""
+
+
+@dataclass(frozen=True)
+class Packing:
+    """positions (N, 3) m; radii (N,) m; box (3,) m (lx, ly, lz, lower corner at the origin)."""
+
+    positions: np.ndarray
+    radii: np.ndarray
+    box: np.ndarray
+    seed: int
+    rel_density: float
+    min_gap: float          # m, smallest sphere-sphere surface gap
+    min_wall_gap: float     # m, smallest sphere-wall gap
+    seconds: float = 0.0
+    method: str = "quench"
+
+    def save(self, path: str | Path) -> None:
+        """Write an npz atomically (temporary file, then rename)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp.npz")
+        np.savez(tmp, positions=self.positions, radii=self.radii, box=self.box,
+                 seed=self.seed, rel_density=self.rel_density, min_gap=self.min_gap,
+                 min_wall_gap=self.min_wall_gap, seconds=self.seconds, method=self.method)
+        tmp.replace(path)
+
+
+def load_packing(path: str | Path) -> Packing:
+    """Read a packing npz written by ``Packing.save``."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return Packing(positions=np.array(z["positions"], dtype=float),
+                           radii=np.array(z["radii"], dtype=float),
+                           box=np.array(z["box"], dtype=float), seed=int(z["seed"]),
+                           rel_density=float(z["rel_density"]), min_gap=float(z["min_gap"]),
+                           min_wall_gap=float(z["min_wall_gap"]), seconds=float(z["seconds"]),
+                           method=str(z["method"]))
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: no packing; run `make packing SCENE=...` first") from None
+    except (KeyError, ValueError, OSError) as exc:
+        raise PackingError(f"{path}: not a packing file ({exc}); delete it and rerun `make packing`") from None
+
+
+def gaps(positions: np.ndarray, radius: float, box: np.ndarray) -> tuple[float, float]:
+    """(smallest sphere-sphere surface gap, smallest sphere-wall gap), m."""
+    tree = cKDTree(positions)
+    d, _ = tree.query(positions, k=2)
+    pair_gap = float(d[:, 1].min() - 2 * radius) if len(positions) > 1 else np.inf
+    wall = np.minimum(positions, box - positions) - radius
+    return pair_gap, float(wall.min())
+
+
+def _penalty(x: np.ndarray, pairs: np.ndarray, r_eff: float, box: np.ndarray):
+    """Soft-sphere penalty (m^2) and its gradient (N*3,) for inflated radius r_eff."""
+    pos = x.reshape(-1, 3)
+    grad = np.zeros_like(pos)
+    energy = 0.0
+    if len(pairs):
+        dvec = pos[pairs[:, 1]] - pos[pairs[:, 0]]
+        dist = np.sqrt(np.einsum("ij,ij->i", dvec, dvec))
+        ov = 2 * r_eff - dist
+        m = ov > 0
+        if m.any():
+            ov, dvec, dist, pm = ov[m], dvec[m], dist[m], pairs[m]
+            energy += 0.5 * float(ov @ ov)
+            f = (ov / np.maximum(dist, 1e-300))[:, None] * dvec   # d(energy)/d(pos2) = -ov * unit
+            np.add.at(grad, pm[:, 0], f)
+            np.add.at(grad, pm[:, 1], -f)
+    lo = r_eff - pos                       # overlap with the lower walls
+    hi = pos + r_eff - box                 # overlap with the upper walls
+    lo_p, hi_p = np.maximum(lo, 0), np.maximum(hi, 0)
+    energy += 0.5 * float((lo_p**2).sum() + (hi_p**2).sum())
+    grad += -lo_p + hi_p
+    return energy, grad.ravel()
+
+
+def _max_overlap(pos, radius, box) -> float:
+    pair_gap, wall_gap = gaps(pos, radius, box)
+    return max(-pair_gap, -wall_gap)
+
+
+def build_packing(count: int, radius: float, box, seed: int, gap: float = 1e-3,
+                  max_rounds: int = 60, progress=None) -> Packing:
+    """Random non-overlapping packing of ``count`` spheres in ``box`` (m).
+
+    ``gap`` is the target minimum surface gap as a fraction of ``radius``.
+    Raises PackingError when the density is above what the quench reaches.
+    """
+    t0 = time.perf_counter()
+    box = np.asarray(box, dtype=float)
+    rng = np.random.default_rng(seed)
+    r_eff = radius * (1.0 + gap)
+    if np.any(box <= 2 * r_eff):
+        raise PackingError(f"box {box.tolist()} m is too small for spheres of radius {radius} m")
+    pos = rng.uniform(r_eff, box - r_eff, size=(count, 3))
+    skin = 0.5 * radius
+    stop = 0.5 * gap * radius      # largest inflated overlap accepted
+    # Grow the spheres to their final size in stages (a quasi-static growth
+    # reaches denser packings than one quench from random centres).
+    growth = list(np.linspace(0.80, 1.0, 9))
+    rounds = 0
+    for stage, factor in enumerate(growth):
+        r_stage = r_eff * factor
+        last = stage == len(growth) - 1
+        for _ in range(max_rounds if last else 3):
+            rounds += 1
+            pairs = cKDTree(pos).query_pairs(2 * r_stage + skin, output_type="ndarray")
+            ref = pos.copy()
+            res = minimize(_penalty, pos.ravel(), args=(pairs, r_stage, box), jac=True,
+                           method="L-BFGS-B",
+                           options={"maxiter": 400, "ftol": 0.0, "gtol": 1e-14 * radius,
+                                    "maxcor": 20})
+            pos = res.x.reshape(-1, 3)
+            moved = float(np.sqrt(((pos - ref) ** 2).sum(axis=1)).max())
+            pair_gap, wall_gap = gaps(pos, r_stage, box)
+            worst = max(-pair_gap, -wall_gap, 0.0)
+            if progress:
+                progress(f"packing round {rounds} (radius x{factor:.3f}): largest overlap "
+                         f"{worst / radius:.2e} R, moved {moved / radius:.2f} R")
+            if worst < stop and moved < skin / 2:
+                break
+        else:
+            if last:
+                rho = count * 4 / 3 * np.pi * radius**3 / np.prod(box)
+                raise PackingError(
+                    f"no overlap-free packing of {count} spheres at relative density {rho:.4f} "
+                    f"after {rounds} rounds (largest overlap {worst / radius:.2e} R): the density "
+                    f"is at or above the jamming density of this walled box; lower "
+                    f"particles.rel_density or raise particles.count (walls lower the density a "
+                    f"small box can hold)")
+    pair_gap, wall_gap = gaps(pos, radius, box)
+    rel = count * 4 / 3 * np.pi * radius**3 / float(np.prod(box))
+    return Packing(positions=pos, radii=np.full(count, radius), box=box, seed=seed,
+                   rel_density=rel, min_gap=pair_gap, min_wall_gap=wall_gap,
+                   seconds=time.perf_counter() - t0)
+
+
+def packing_for_scene(scene, progress=None) -> Packing:
+    """The packing a scene defines (same scene, same packing)."""
+    p = scene.particles
+    return build_packing(p.count, p.radius, scene.box0, p.seed, gap=p.gap, progress=progress)

@@ -1,0 +1,409 @@
+"""Scenes: the TOML file that defines a run, validated once at load.
+
+``load(path) -> Scene`` reads a TOML file with the standard library's
+``tomllib``, checks every key against ``SCHEMA`` and returns a frozen
+dataclass tree.  Any problem raises ``SceneError`` whose message names the
+key, the bad value and what is allowed; an unknown key names the closest
+known one.  This module imports with the standard library alone, so YADE's
+own Python can use it.
+
+``SCHEMA`` is the single source of the scene reference: the README's table
+is generated from it (``python -m gma scene-doc``).
+"""
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import hashlib
+import json
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+from gma.conventions import PROBE_SCHEMES, PROBE_SETS
+from gma.hertz import WALL_LAWS
+
+
+class SceneError(ValueError):
+    """A scene file is malformed; the message names the key and what is allowed."""
+
+
+@dataclass(frozen=True)
+class Field:
+    """One scene setting: its type, default (``REQUIRED`` if none), check and meaning."""
+
+    kind: type | tuple[type, ...]
+    default: Any
+    doc: str
+    check: Callable[[Any], str | None] | None = None
+    unit: str = ""
+
+
+REQUIRED = object()
+
+
+# --- checks: each returns None when the value is fine, else what is allowed ---
+
+def _between(lo: float, hi: float, lo_open: bool = False, hi_open: bool = False):
+    def check(v):
+        ok_lo = v > lo if lo_open else v >= lo
+        ok_hi = v < hi if hi_open else v <= hi
+        if ok_lo and ok_hi and math.isfinite(v):
+            return None
+        return f"a number in {'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}"
+    return check
+
+
+def _positive(v):
+    return None if (math.isfinite(v) and v > 0) else "a finite number > 0"
+
+
+def _non_negative(v):
+    return None if (math.isfinite(v) and v >= 0) else "a finite number >= 0"
+
+
+def _positive_int(v):
+    return None if v >= 1 else "an integer >= 1"
+
+
+def _one_of(options):
+    def check(v):
+        return None if v in options else "one of " + ", ".join(repr(o) for o in options)
+    return check
+
+
+def _zero(what):
+    def check(v):
+        return None if v == 0 else f"0 ({what})"
+    return check
+
+
+def _zero_vector(v):
+    if len(v) == 3 and all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in v):
+        if all(c == 0 for c in v):
+            return None
+    return "[0, 0, 0] (the packing is weightless: the engines simulate no gravity)"
+
+
+def _strictly_increasing_strains(v):
+    if len(v) == 0:
+        return "a non-empty list of eps33 values"
+    for x in v:
+        if isinstance(x, bool) or not isinstance(x, (int, float)) or not (0 <= x < 1):
+            return "a list of eps33 values each in [0, 1)"
+    if any(b <= a for a, b in zip(v, v[1:])):
+        return "a strictly increasing list of eps33 values in [0, 1)"
+    return None
+
+
+SCHEMA: dict[str, dict[str, Field]] = {
+    "scene": {
+        "name": Field(str, REQUIRED, "Scene name; the run directory is runs/<name>/."),
+        "description": Field(str, "", "Free text shown in reports."),
+    },
+    "particles": {
+        "count": Field(int, REQUIRED, "Number of spheres.", _positive_int),
+        "radius": Field(float, REQUIRED, "Sphere radius (all spheres identical).", _positive, "m"),
+        "rel_density": Field(float, REQUIRED,
+                             "Initial relative density (solid fraction) of the packing in the box; "
+                             "the box volume is count * 4/3 pi R^3 / rel_density.",
+                             _between(0.0, 0.74, lo_open=True, hi_open=True)),
+        "aspect": Field(float, 1.0, "Box height over base side, lz0 / lx0 (square base).",
+                        _between(0.1, 10.0)),
+        "seed": Field(int, 1, "Seed of the random initial packing.", _non_negative),
+        "gap": Field(float, 1e-3,
+                     "Minimum gap between spheres and to walls in the initial packing, as a fraction "
+                     "of the radius (the packing is built with radii inflated by this much).",
+                     _between(0.0, 0.1)),
+    },
+    "material": {
+        "young": Field(float, REQUIRED, "Young's modulus E of the spheres.", _positive, "Pa"),
+        "poisson": Field(float, REQUIRED, "Poisson's ratio nu.",
+                         _between(-1.0, 0.5, lo_open=True, hi_open=True)),
+        "density": Field(float, 2500.0,
+                         "Mass density, used only by YADE's dynamics (inertia of the relaxation); "
+                         "quasi-static results do not depend on it.", _positive, "kg/m^3"),
+    },
+    "contact": {
+        "law": Field(str, "hertz", "Normal contact law: only 'hertz' (F = n_H gamma^1.5).",
+                     _one_of(("hertz",))),
+        "friction": Field(float, 0.0, "Interparticle friction coefficient; the Hertz law here is "
+                          "frictionless, so only 0 is supported.", _zero("frictionless Hertz law")),
+        "wall_law": Field(str, "box",
+                          "Sphere-wall law. 'box': YADE Box walls of the spheres' own material, "
+                          "F = n_H (R - d)^1.5 with d the centre-to-plane distance (the same n_H as "
+                          "sphere-sphere).", _one_of(WALL_LAWS)),
+    },
+    "body_forces": {
+        "gravity": Field(list, [0.0, 0.0, 0.0], "Gravity vector; the study is weightless.",
+                         _zero_vector, "m/s^2"),
+    },
+    "walls": {
+        "kind": Field(str, "rigid", "Walls are rigid planes.", _one_of(("rigid",))),
+        "friction": Field(float, 0.0, "Wall friction coefficient; only 0 (frictionless walls).",
+                          _zero("frictionless walls")),
+    },
+    "loading": {
+        "final_eps33": Field(float, REQUIRED, "Final nominal axial strain 1 - lz/lz0 (compression).",
+                             _between(0.0, 1.0, hi_open=True)),
+        "increment": Field(float, 0.005, "Compaction increment of eps33 between recorded steps.",
+                           _between(0.0, 0.1, lo_open=True)),
+        "probe_eps33": Field(list, REQUIRED,
+                             "eps33 values of the probe points (each is rounded to the nearest "
+                             "compaction step).", _strictly_increasing_strains),
+    },
+    "probes": {
+        "set": Field(str, "paper9",
+                     "Perturbation set: " + ", ".join(repr(k) for k in PROBE_SETS)
+                     + " (paper9: the paper's six singles and three normal pairs).",
+                     _one_of(tuple(PROBE_SETS))),
+        "magnitude": Field(float, 1e-4, "Probe strain magnitude h (tensor components).",
+                           _between(0.0, 0.05, lo_open=True)),
+        "scheme": Field(str, "central",
+                        "'central': each perturbation at +h and -h (sigma drops out); 'one-sided': "
+                        "+h only, with sigma from the walls (the paper's scheme).",
+                        _one_of(PROBE_SCHEMES)),
+        "shear_mode": Field(str, "tilt",
+                            "How shear probes meet the walls: 'tilt' rotates the walls with the "
+                            "affine deformation (the box becomes a parallelepiped); 'slide' deforms "
+                            "the particles affinely and only translates the walls.",
+                            _one_of(("tilt", "slide"))),
+    },
+    "yade": {
+        "damping": Field(float, 0.5, "NewtonIntegrator numerical damping.", _between(0.0, 1.0, hi_open=True)),
+        "timestep_safety": Field(float, 0.8, "GlobalStiffnessTimeStepper safety coefficient.",
+                                 _between(0.0, 1.0, lo_open=True)),
+        "tolerance": Field(float, 1e-5,
+                           "Relaxation stops when the mean residual force over the contact-force "
+                           "scale n_H (1e-3 R)^1.5 (fixed, so it works with few contacts) drops below "
+                           "this, and unbalancedForce() is below it too when there are contacts.",
+                           _between(0.0, 1.0, lo_open=True)),
+        "max_steps": Field(int, 200000, "Cap on DEM steps per relaxation; a capped relaxation is "
+                           "recorded as not converged.", _positive_int),
+        "check_every": Field(int, 200, "DEM steps between convergence and divergence checks.",
+                             _positive_int),
+        "threads": Field(int, 1, "OpenMP threads for YADE (-j); THREADS= overrides.", _positive_int),
+        "affine_premap": Field(bool, True, "Map the particles affinely with each increment and probe "
+                               "before relaxing (fewer relaxation steps, same end state).", None),
+    },
+    "pma": {
+        "tolerance": Field(float, 1e-9,
+                           "Equilibrium tolerance: max residual force over the force scale "
+                           "n_H (1e-3 R)^1.5.", _between(0.0, 1.0, lo_open=True)),
+        "max_iterations": Field(int, 500, "Newton iterations per minimisation.", _positive_int),
+        "probes": Field(str, "both",
+                        "'hessian': exact tangent only; 'relax': nonlinear probe relaxations like "
+                        "YADE; 'both'.", _one_of(("hessian", "relax", "both"))),
+    },
+}
+
+
+def _type_name(kind) -> str:
+    kinds = kind if isinstance(kind, tuple) else (kind,)
+    names = {int: "integer", float: "number", str: "string", bool: "true/false", list: "list"}
+    return " or ".join(names.get(k, k.__name__) for k in kinds)
+
+
+def _coerce(key: str, value: Any, field: Field) -> Any:
+    """Type-check (ints accepted for floats) and return the value in its canonical type."""
+    kind = field.kind
+    if kind is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise SceneError(f"{key} = {value!r}: expected a number")
+        return float(value)
+    if kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise SceneError(f"{key} = {value!r}: expected an integer")
+        return value
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise SceneError(f"{key} = {value!r}: expected true or false")
+        return value
+    if kind is list:
+        if not isinstance(value, list):
+            raise SceneError(f"{key} = {value!r}: expected a list")
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
+            raise SceneError(f"{key} = {value!r}: expected a list of numbers")
+        return tuple(float(v) for v in value)
+    if not isinstance(value, kind):
+        raise SceneError(f"{key} = {value!r}: expected a {_type_name(kind)}")
+    return value
+
+
+def _closest(name: str, known) -> str:
+    match = difflib.get_close_matches(name, list(known), n=1, cutoff=0.5)
+    return f" (did you mean '{match[0]}'?)" if match else ""
+
+
+# --- the frozen dataclass tree, one class per section, built from SCHEMA ---
+
+def _section_class(section: str, fields: dict[str, Field]):
+    return dataclasses.make_dataclass(
+        section.title().replace("_", "") + "Section",
+        [(name, Any) for name in fields],
+        frozen=True,
+    )
+
+
+_SECTION_CLASSES = {name: _section_class(name, fields) for name, fields in SCHEMA.items()}
+
+
+@dataclass(frozen=True)
+class Scene:
+    """A validated scene.  Sections are frozen dataclasses named as in the TOML file."""
+
+    scene: Any
+    particles: Any
+    material: Any
+    contact: Any
+    body_forces: Any
+    walls: Any
+    loading: Any
+    probes: Any
+    yade: Any
+    pma: Any
+    source: str = ""
+
+    @property
+    def name(self) -> str:
+        return self.scene.name
+
+    def to_dict(self) -> dict:
+        """Normalised content (every key, defaults filled in, lists as lists)."""
+        out = {}
+        for section in SCHEMA:
+            values = dataclasses.asdict(getattr(self, section))
+            out[section] = {k: list(v) if isinstance(v, tuple) else v for k, v in values.items()}
+        return out
+
+    @property
+    def hash(self) -> str:
+        """sha256 (first 16 hex digits) of the normalised content: identifies the run."""
+        text = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+    # --- derived geometry, used by both engines ---
+
+    @property
+    def particle_volume(self) -> float:
+        """Total solid volume (m^3)."""
+        return self.particles.count * 4.0 / 3.0 * math.pi * self.particles.radius**3
+
+    @property
+    def box0(self) -> tuple[float, float, float]:
+        """Initial box (lx, ly, lz) in m giving exactly the initial relative density."""
+        v = self.particle_volume / self.particles.rel_density
+        side = (v / self.particles.aspect) ** (1.0 / 3.0)
+        return (side, side, side * self.particles.aspect)
+
+    def compaction_steps(self) -> list[float]:
+        """eps33 of each recorded step, 0 first, the probe points included exactly."""
+        inc = self.loading.increment
+        n = int(math.floor(self.loading.final_eps33 / inc + 1e-9))
+        path = {round(i * inc, 12) for i in range(n + 1)}
+        path.add(round(self.loading.final_eps33, 12))
+        path.update(round(e, 12) for e in self.loading.probe_eps33)
+        return sorted(path)
+
+    def probe_steps(self) -> list[int]:
+        """Indices into compaction_steps() of the probe points."""
+        path = self.compaction_steps()
+        wanted = {round(e, 12) for e in self.loading.probe_eps33}
+        return [i for i, e in enumerate(path) if e in wanted]
+
+    def with_changes(self, **sections: dict) -> "Scene":
+        """A new validated scene with some keys replaced: with_changes(yade={'threads': 2})."""
+        data = self.to_dict()
+        for section, values in sections.items():
+            if section not in data:
+                raise SceneError(f"[{section}]: unknown section{_closest(section, SCHEMA)}")
+            data[section].update(values)
+        return from_dict(data, source=self.source)
+
+
+def from_dict(data: Any, source: str = "<dict>") -> Scene:
+    """Validate a parsed TOML document and return the Scene.  Raises SceneError."""
+    if not isinstance(data, dict):
+        raise SceneError(f"{source}: the scene must be a TOML table, got {type(data).__name__}")
+    for section in data:
+        if section not in SCHEMA:
+            raise SceneError(f"[{section}]: unknown section{_closest(section, SCHEMA)}; "
+                             f"known sections: {', '.join(SCHEMA)}")
+    built = {}
+    for section, fields in SCHEMA.items():
+        given = data.get(section, {})
+        if not isinstance(given, dict):
+            raise SceneError(f"[{section}] = {given!r}: expected a table of settings")
+        for key in given:
+            if key not in fields:
+                raise SceneError(f"{section}.{key}: unknown key{_closest(key, fields)}; "
+                                 f"known keys of [{section}]: {', '.join(fields)}")
+        values = {}
+        for key, field in fields.items():
+            full = f"{section}.{key}"
+            if key not in given:
+                if field.default is REQUIRED:
+                    raise SceneError(f"{full}: missing; {field.doc}")
+                value = field.default
+                if isinstance(value, list):
+                    value = tuple(value)
+            else:
+                value = _coerce(full, given[key], field)
+            if field.check is not None:
+                problem = field.check(value)
+                if problem:
+                    shown = list(value) if isinstance(value, tuple) else value
+                    raise SceneError(f"{full} = {shown!r}: must be {problem}")
+            values[key] = value
+        built[section] = _SECTION_CLASSES[section](**values)
+    scene = Scene(**built, source=source)
+    _check_consistency(scene)
+    return scene
+
+
+def _check_consistency(scene: Scene) -> None:
+    """Rules that involve more than one key."""
+    final = scene.loading.final_eps33
+    for e in scene.loading.probe_eps33:
+        if e > final + 1e-12:
+            raise SceneError(f"loading.probe_eps33 contains {e}: must be <= loading.final_eps33 = {final}")
+    if scene.loading.increment > final and final > 0:
+        raise SceneError(f"loading.increment = {scene.loading.increment}: must be <= "
+                         f"loading.final_eps33 = {final}")
+    if scene.probes.scheme == "one-sided" and scene.probes.set == "full21":
+        raise SceneError("probes.scheme = 'one-sided' with probes.set = 'full21': the one-sided "
+                         "scheme is the paper's nine-probe scheme; use 'paper9' or 'central'")
+
+
+def load(path: str | Path) -> Scene:
+    """Read and validate a scene TOML file.  Raises SceneError naming the key."""
+    path = Path(path)
+    if not path.is_file():
+        raise SceneError(f"{path}: no such scene file (scenes live in scenes/<name>.toml)")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise SceneError(f"{path}: not valid TOML: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise SceneError(f"{path}: not UTF-8 text: {exc}") from None
+    return from_dict(data, source=str(path))
+
+
+def resolve(name_or_path: str, scenes_dir: str | Path = "scenes") -> Path:
+    """'small' -> scenes/small.toml; a path is returned as it is."""
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.is_file():
+        return p
+    return Path(scenes_dir) / f"{name_or_path}.toml"
+
+
+def reference_markdown() -> str:
+    """The README's scene reference table, generated from SCHEMA."""
+    lines = ["| key | type | default | unit | meaning |", "| --- | --- | --- | --- | --- |"]
+    for section, fields in SCHEMA.items():
+        for key, f in fields.items():
+            default = "required" if f.default is REQUIRED else json.dumps(f.default)
+            lines.append(f"| `{section}.{key}` | {_type_name(f.kind)} | {default} | {f.unit} | {f.doc} |")
+    return "\n".join(lines)
