@@ -176,9 +176,10 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "timestep_safety": Field(float, 0.8, "GlobalStiffnessTimeStepper safety coefficient.",
                                  _between(0.0, 1.0, lo_open=True)),
         "tolerance": Field(float, 1e-5,
-                           "Relaxation stops when the mean residual force over the contact-force "
-                           "scale n_H (1e-3 R)^1.5 (fixed, so it works with few contacts) drops below "
-                           "this, and unbalancedForce() is below it too when there are contacts.",
+                           "Relaxation stops when the equilibrium residual (max net force on a "
+                           "particle over gma.geometry.force_scale: the larger of the mean contact "
+                           "force and n_H (1e-3 R)^1.5, so it works with few or no contacts) is "
+                           "below this.",
                            _between(0.0, 1.0, lo_open=True)),
         "max_steps": Field(int, 200000, "Cap on DEM steps per relaxation; a capped relaxation is "
                            "recorded as not converged.", _positive_int),
@@ -190,8 +191,8 @@ SCHEMA: dict[str, dict[str, Field]] = {
     },
     "pma": {
         "tolerance": Field(float, 1e-9,
-                           "Equilibrium tolerance: max residual force over the force scale "
-                           "n_H (1e-3 R)^1.5.", _between(0.0, 1.0, lo_open=True)),
+                           "Equilibrium tolerance on the same residual as yade.tolerance "
+                           "(max net force over gma.geometry.force_scale).", _between(0.0, 1.0, lo_open=True)),
         "max_iterations": Field(int, 500, "Newton iterations per minimisation.", _positive_int),
         "probes": Field(str, "both",
                         "'hessian': exact tangent only; 'relax': nonlinear probe relaxations like "
