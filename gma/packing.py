@@ -11,6 +11,8 @@ neighbour list.  The minimisation stops once every inflated overlap is below
 gap R / 2, which leaves a true minimum gap of at least gap R between spheres
 and gap R / 2 to the walls.  Below the jamming density of the walled box this
 always succeeds; above it the penalty has no zero and ``PackingError`` says so.
+
+``load_packing`` needs numpy only (YADE's Python uses it); building needs scipy.
 """
 from __future__ import annotations
 
@@ -19,8 +21,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.optimize import minimize
-from scipy.spatial import cKDTree
 
 
 class PackingError(RuntimeError):
@@ -71,6 +71,8 @@ def load_packing(path: str | Path) -> Packing:
 
 def gaps(positions: np.ndarray, radius: float, box: np.ndarray) -> tuple[float, float]:
     """(smallest sphere-sphere surface gap, smallest sphere-wall gap), m."""
+    from scipy.spatial import cKDTree
+
     tree = cKDTree(positions)
     d, _ = tree.query(positions, k=2)
     pair_gap = float(d[:, 1].min() - 2 * radius) if len(positions) > 1 else np.inf
@@ -114,6 +116,9 @@ def build_packing(count: int, radius: float, box, seed: int, gap: float = 1e-3,
     ``gap`` is the target minimum surface gap as a fraction of ``radius``.
     Raises PackingError when the density is above what the quench reaches.
     """
+    from scipy.optimize import minimize
+    from scipy.spatial import cKDTree
+
     t0 = time.perf_counter()
     box = np.asarray(box, dtype=float)
     rng = np.random.default_rng(seed)
