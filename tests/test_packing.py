@@ -1,0 +1,65 @@
+"""The shared initial packing: no overlap, inside the box, exact density, reproducible."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.distance import pdist
+
+from gma.packing import PackingError, build_packing, load_packing, packing_for_scene
+
+# The quench leaves at least half the requested gap (see gma.packing); the
+# test demands strictly no overlap with the true radius.
+R = 250e-6
+
+
+def test_no_overlap_inside_box_exact_density(tiny_scene, tiny_packing):
+    p = tiny_packing
+    d = pdist(p.positions)
+    assert d.min() - 2 * R >= 0.0
+    assert p.min_gap == pytest.approx(d.min() - 2 * R)
+    assert np.all(p.positions - R >= 0) and np.all(p.positions + R <= p.box)
+    assert p.min_wall_gap >= 0
+    solid = len(p.radii) * 4 / 3 * np.pi * R**3
+    assert solid / np.prod(p.box) == pytest.approx(tiny_scene.particles.rel_density, rel=1e-13)
+    assert p.rel_density == pytest.approx(tiny_scene.particles.rel_density, rel=1e-13)
+    assert len(p.radii) == tiny_scene.particles.count
+
+
+def test_same_seed_same_packing_different_seed_different(tiny_scene, tiny_packing):
+    again = packing_for_scene(tiny_scene)
+    np.testing.assert_array_equal(again.positions, tiny_packing.positions)
+    other = packing_for_scene(tiny_scene.with_changes(particles={"seed": 2}))
+    assert np.abs(other.positions - tiny_packing.positions).max() > R
+
+
+def test_save_load_round_trip(tmp_path, tiny_packing):
+    path = tmp_path / "sub" / "packing.npz"
+    tiny_packing.save(path)
+    back = load_packing(path)
+    np.testing.assert_array_equal(back.positions, tiny_packing.positions)
+    assert back.seed == tiny_packing.seed and back.min_gap == tiny_packing.min_gap
+    assert not list(path.parent.glob("*.tmp*"))
+
+
+def test_bad_packing_file_is_named(tmp_path):
+    bad = tmp_path / "packing.npz"
+    bad.write_text("not a zip")
+    with pytest.raises(PackingError, match="packing.npz"):
+        load_packing(bad)
+    with pytest.raises(FileNotFoundError, match="make packing"):
+        load_packing(tmp_path / "none.npz")
+
+
+def test_too_dense_is_a_clear_error():
+    side = (60 * 4 / 3 * np.pi * R**3 / 0.70) ** (1 / 3)
+    with pytest.raises(PackingError, match="rel_density"):
+        build_packing(60, R, [side] * 3, seed=1, max_rounds=5)
+
+
+@pytest.mark.slow
+def test_small_scene_packing_at_058():
+    from gma.scene import load
+    from conftest import SCENES
+    p = packing_for_scene(load(SCENES / "small.toml"))
+    assert p.min_gap >= 0 and p.min_wall_gap >= 0
+    assert p.rel_density == pytest.approx(0.58, rel=1e-13)
