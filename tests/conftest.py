@@ -37,3 +37,13 @@ def tiny_scene():
 def tiny_packing(tiny_scene):
     from gma.packing import packing_for_scene
     return packing_for_scene(tiny_scene)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    """In CI a skipped YADE test counts as failed, whatever skipped it."""
+    outcome = yield
+    report = outcome.get_result()
+    if os.environ.get("CI") and report.skipped and item.get_closest_marker("yade"):
+        report.outcome = "failed"
+        report.longrepr = f"{item.nodeid}: a YADE test was skipped in CI ({report.longrepr})"
