@@ -134,3 +134,40 @@ def estimate(contacts: dict, volume: float, include_walls: bool = False) -> dict
             out[f"C{i + 1}{j + 1}_affine"] = float(c_aff[i, j])
     out["affine_ti_defect"] = ti_projection(c_aff).defect
     return out
+
+
+def synthetic_contacts(params, n_contacts: int, rng: np.random.Generator,
+                       l_mean: float = 1.0e-3, l_spread: float = 0.1,
+                       volume: float | None = None) -> tuple[dict, float]:
+    """A contact list drawn from known TI GMA parameters, and its volume (m^3).
+
+    ``params`` is a :class:`gma.model.TIParams` with a'20 strictly inside
+    (-1, 2).  Directions are drawn from xi' (rejection sampling), |l| uniform
+    in l_mean (1 +- l_spread) independently of direction, so the
+    |l|^2-weighted direction density is xi'.  Each contact gets
+    ``s_n = (L / Kn) xi(n) / xi'(n)``, so the s_n |l|^2-weighted density is xi
+    and (1/V) sum s_n |l|^2 = L^2 / Kn in expectation (L = l^2 rho_c).  The
+    default volume makes the contact density 6 contacts per (2 l_mean)^3.
+    Contacts are particle-particle (ids >= 0); overlap and fn follow Hertz,
+    fn = (2/3) kn overlap, for an arbitrary 1 um mean overlap.
+    """
+    from gma.distribution import sample_directions, xi_of_directions
+
+    nc = int(n_contacts)
+    n = sample_directions(params.fabric_p, nc, rng)
+    length = l_mean * rng.uniform(1.0 - l_spread, 1.0 + l_spread, nc)
+    if volume is None:
+        volume = nc * (2.0 * l_mean) ** 3 / 6.0
+    # L in expectation (not the sample value), so the parameters are the population's
+    l2rho_c = nc * l_mean**2 * (1.0 + l_spread**2 / 3.0) / volume
+    ratio = xi_of_directions(n, params.fabric) / xi_of_directions(n, params.fabric_p)
+    kn = params.Kn / l2rho_c / ratio
+    overlap = 1.0e-6 * rng.uniform(0.5, 1.5, nc)
+    ids = np.sort(rng.choice(10 * nc + 10, size=(nc, 2), replace=True), axis=1)
+    contacts = {
+        "id1": ids[:, 0], "id2": ids[:, 1] + 1,
+        "branch": n * length[:, None], "normal": n.copy(),
+        "overlap": overlap, "kn": kn, "fn": 2.0 / 3.0 * kn * overlap,
+        "is_wall": np.zeros(nc, dtype=bool),
+    }
+    return contacts, float(volume)
