@@ -103,8 +103,9 @@ def test_paper_printed_s44_at_representative_points():
     # late compaction in the paper: a20 -> -0.5, a40 -> 2.0; with a'20 = 0.5, Ks = Kn/10
     p = M.TIParams(1.0, 0.1, -0.5, 2.0, 0.5)
     s_p, s_d = M.compliance_paper_printed(p)[3, 3], M.compliance(p)[3, 3]
-    assert np.isclose(s_d, 46.2265, rtol=1e-5) and np.isclose(s_p, 42.7543, rtol=1e-5)
-    assert np.isclose(s_p / s_d - 1, -0.0751, atol=1e-4)
+    # exact rationals at this point: 9985/216 = 46.2269 (integral), 9235/216 = 42.7546 (printed)
+    assert np.isclose(s_d, 9985 / 216, rtol=1e-14) and np.isclose(s_p, 9235 / 216, rtol=1e-14)
+    assert np.isclose(s_p / s_d - 1, -750 / 9985, rtol=1e-12)     # -7.5 %
     # isotropy: printed S44 = 2.4/Kn + (27/7)/Ks breaks S44 = 2 (S11 - S12) = 2.4/Kn + 3.6/Ks
     iso = M.TIParams(1.0, 1.0)
     sp = M.compliance_paper_printed(iso)
