@@ -1,0 +1,258 @@
+"""Energy minimisation: damped Newton on a sparse Hessian, L-BFGS fallback.
+
+Knows no physics: it takes callables.
+
+``minimize(fun, hess, x0, residual, tol, ...)``
+
+* ``fun(x) -> (E, g)``: energy and gradient (flat arrays).
+* ``hess(x, dofs) -> scipy.sparse`` (nd, nd): the Hessian restricted to the
+  boolean dof mask ``dofs`` with the other dofs held fixed.
+* ``residual(x, g) -> float``: the convergence measure; converged when <= tol.
+* ``split(x) -> (newton, jacobi)`` (optional): bool dof masks.  ``newton``
+  dofs get the Newton step on their Hessian; ``jacobi`` dofs (rattlers in the
+  caller's words: too few constraints for a nonsingular block) are taken out of
+  the Newton solve and get a block-diagonal step on their own ``block`` x
+  ``block`` blocks, eigenvalues replaced by max(|lambda|, floor) (so a zero or
+  negative curvature never gives a singular solve or an uphill step); the
+  remaining dofs (no gradient, no curvature: free particles) are held.
+
+Newton step: (H + mu I) p = -g by sparse LU (SuperLU, symmetric ordering,
+diagonal pivots, so the signs of U's diagonal are the inertia of H: a
+negative pivot means H + mu I is not positive definite and mu grows, a
+Levenberg shift).  Line search: backtracking (Armijo) on the energy, with the
+step capped to ``max_step`` per block (trust region), so the unbounded
+derivative of the Hertz stiffness at contact onset (k ~ overlap^1/2) costs a
+few backtracks, not a stall.  Where the predicted decrease is below the
+resolution of the energy (the last iterations at tight tolerances) a step is
+accepted when it lowers the residual instead.  mu shrinks after full steps.
+A factorisation can be reused over iterations (and supplied from outside, e.g.
+the equilibrium Hessian for a probe relaxation) while the residual keeps
+dropping fast (modified Newton); otherwise it is refactorised.
+
+After ``max_failures`` failed Newton steps in a row, ``fallback_iterations``
+of scipy's L-BFGS-B run before Newton resumes.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spl
+
+ENGINE_NAMES = ("newton_sparse_lu_linesearch", "lbfgs_fallback")
+
+
+@dataclass
+class MinimizeResult:
+    """x, energy, gradient at x, residual, converged flag and counters."""
+
+    x: np.ndarray
+    energy: float
+    grad: np.ndarray
+    residual: float
+    converged: bool
+    iterations: int = 0
+    newton_iterations: int = 0
+    fallback_iterations: int = 0
+    factorizations: int = 0
+    evaluations: int = 0
+    backtracks: int = 0
+    max_shift: float = 0.0
+    seconds: float = 0.0
+    message: str = ""
+    factor: object = None
+    history: list = field(default_factory=list)
+
+
+class Factor:
+    """An LU factorisation of (H + mu I) over a dof mask, with its inertia."""
+
+    def __init__(self, H: sp.spmatrix, dofs: np.ndarray, shift: float):
+        self.dofs = np.array(dofs, dtype=bool, copy=True)
+        self.shift = shift
+        A = H if shift == 0 else H + shift * sp.eye(H.shape[0], format="csc")
+        self.lu = spl.splu(sp.csc_matrix(A), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                           options=dict(SymmetricMode=True))
+        piv = self.lu.U.diagonal()
+        self.symmetric_pivots = bool(np.array_equal(self.lu.perm_r, self.lu.perm_c))
+        self.negative = int(np.sum(piv < 0)) if self.symmetric_pivots else -1
+        pmax = float(np.max(np.abs(piv), initial=0.0))
+        self.min_pivot_ratio = float(np.min(np.abs(piv), initial=np.inf) / pmax) if pmax > 0 else 0.0
+
+    @property
+    def positive_definite(self) -> bool:
+        return self.negative == 0 and self.min_pivot_ratio > 1e-14
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        return self.lu.solve(b)
+
+    def matches(self, dofs) -> bool:
+        return self.dofs.shape == dofs.shape and bool(np.array_equal(self.dofs, dofs))
+
+
+def factorize(H, dofs, scale: float, shift0: float = 0.0, max_tries: int = 12) -> Factor:
+    """Factor of H + mu I with the smallest mu in {shift0, 1e-8, 1e-6 ... } * scale that is PD."""
+    mu = shift0
+    for _ in range(max_tries):
+        f = Factor(H, dofs, mu * scale)
+        if f.positive_definite:
+            f.mu = mu
+            return f
+        mu = 1e-8 if mu == 0 else mu * 10.0
+    f.mu = mu
+    return f
+
+
+def _block_step(Hj, g, block: int, floor_rel: float = 1e-6):
+    """-B^-1 g with B the block diagonal of Hj, eigenvalues |lambda| floored."""
+    nb = Hj.shape[0] // block
+    if nb == 0:
+        return np.zeros(0)
+    Hd = sp.csr_matrix(Hj)
+    blocks = np.zeros((nb, block, block))
+    rows = np.arange(nb) * block
+    for a in range(block):
+        for b in range(block):
+            blocks[:, a, b] = np.asarray(Hd[rows + a, rows + b]).ravel()
+    w, V = np.linalg.eigh(blocks)
+    scale = np.maximum(np.abs(w).max(axis=1, keepdims=True), 1e-300)
+    w = np.maximum(np.abs(w), floor_rel * scale)
+    gb = g.reshape(nb, block)
+    y = np.einsum("nab,na->nb", V, gb) / w
+    return -np.einsum("nab,nb->na", V, y).ravel()
+
+
+def _cap(p, max_step, block):
+    """Largest alpha <= 1 keeping every block's displacement below max_step."""
+    if max_step is None or len(p) == 0:
+        return 1.0
+    m = float(np.sqrt(np.max(np.sum(p.reshape(-1, block) ** 2, axis=1))))
+    return 1.0 if m <= max_step else max_step / m
+
+
+def minimize(fun, hess, x0, residual, tol: float, max_iterations: int = 500, split=None,
+             block: int = 3, max_step=None, factor: Factor | None = None, reuse: bool = True,
+             reuse_rate: float = 0.1, max_failures: int = 3, fallback_iterations: int = 200,
+             callback=None) -> MinimizeResult:
+    """Minimise fun from x0 until residual(x, g) <= tol (see the module docstring)."""
+    t0 = time.perf_counter()
+    x = np.array(x0, dtype=float, copy=True)
+    E, g = fun(x)
+    res = MinimizeResult(x=x, energy=E, grad=g, residual=residual(x, g), converged=False,
+                         evaluations=1)
+    if not np.isfinite(E):
+        res.message = "energy is not finite at the start"
+        return res
+    failures = 0
+    mu = 0.0
+    keep = factor            # a factorisation that may be reused
+    while res.residual > tol and res.iterations < max_iterations:
+        res.iterations += 1
+        if split is None:
+            newton, jacobi = np.ones(len(x), dtype=bool), np.zeros(len(x), dtype=bool)
+        else:
+            newton, jacobi = split(x)
+        p = np.zeros_like(x)
+        fresh = False
+        if newton.any():
+            if keep is not None and reuse and keep.matches(newton):
+                fac = keep
+            else:
+                H = hess(x, newton)
+                scale = float(np.mean(np.abs(H.diagonal()))) or 1.0
+                fac = factorize(H, newton, scale, shift0=mu)
+                res.factorizations += 1
+                res.max_shift = max(res.max_shift, fac.mu)
+                fresh = True
+            p[newton] = -fac.solve(g[newton])
+        else:
+            fac = None
+        if jacobi.any():
+            p[jacobi] = _block_step(hess(x, jacobi), g[jacobi], block)
+        slope = float(g @ p)
+        if not np.isfinite(slope) or slope >= 0:
+            # not a descent direction (indefinite reused factor, roundoff): refactor, shift up
+            keep = None
+            mu = max(mu * 10.0, 1e-6)
+            failures += 1
+            if failures >= max_failures:
+                _fallback(fun, residual, res, tol, fallback_iterations, x_ref=x)
+                x, E, g = res.x, res.energy, res.grad
+                failures = 0
+            continue
+        alpha = _cap(p, max_step, block)
+        accepted = False
+        tiny = abs(slope) <= 1e-11 * max(abs(E), 1e-300)
+        while alpha > 1e-12:
+            xn = x + alpha * p
+            En, gn = fun(xn)
+            res.evaluations += 1
+            if np.isfinite(En):
+                if En <= E + 1e-4 * alpha * slope:
+                    accepted = True
+                    break
+                if tiny or En - E <= 1e-13 * abs(E):
+                    rn = residual(xn, gn)
+                    if rn < res.residual:
+                        accepted = True
+                        break
+            alpha *= 0.5
+            res.backtracks += 1
+        if not accepted:
+            keep = None
+            mu = max(mu * 10.0, 1e-6)
+            failures += 1
+            if failures >= max_failures:
+                _fallback(fun, residual, res, tol, fallback_iterations, x_ref=x)
+                x, E, g = res.x, res.energy, res.grad
+                failures = 0
+            continue
+        failures = 0
+        r_old = res.residual
+        x, E, g = xn, En, gn
+        res.x, res.energy, res.grad = x, E, g
+        res.residual = residual(x, g)
+        res.newton_iterations += 1
+        res.history.append((res.iterations, E, res.residual, alpha, fac.mu if fac is not None and hasattr(fac, "mu") else 0.0))
+        if alpha == 1.0:
+            mu = mu / 10.0 if mu > 1e-8 else 0.0
+        # keep the factor while it converges fast; otherwise refactor next time
+        if fac is not None and reuse and alpha == 1.0 and res.residual < reuse_rate * r_old:
+            keep = fac
+        else:
+            keep = None
+        if callback is not None:
+            callback(res)
+    res.converged = bool(res.residual <= tol)
+    res.factor = keep if keep is not None else None
+    if not res.message:
+        res.message = "converged" if res.converged else f"not converged after {res.iterations} iterations"
+    res.seconds = time.perf_counter() - t0
+    return res
+
+
+def _fallback(fun, residual, res: MinimizeResult, tol, iterations, x_ref):
+    """A burst of L-BFGS-B from res.x (in place on res)."""
+    from scipy.optimize import minimize as sp_minimize
+
+    scale = float(np.max(np.abs(x_ref))) or 1.0
+    best = {"x": res.x, "E": res.energy, "g": res.grad}
+    count = [0]
+
+    def f(z):
+        xx = z * scale
+        E, g = fun(xx)
+        count[0] += 1
+        if np.isfinite(E) and E < best["E"]:
+            best.update(x=xx, E=E, g=g)
+        return E, g * scale
+
+    sp_minimize(f, res.x / scale, jac=True, method="L-BFGS-B",
+                options={"maxiter": iterations, "ftol": 0.0, "gtol": 0.0, "maxcor": 30})
+    res.x, res.energy, res.grad = best["x"], best["E"], best["g"]
+    res.residual = residual(res.x, res.grad)
+    res.evaluations += count[0]
+    res.fallback_iterations += count[0]
+    res.iterations += 1

@@ -1,0 +1,242 @@
+"""A packing between walls: the kernel wrapped with a neighbour list, for the minimiser.
+
+``System(radii, law, wall_points, wall_normals, centre)`` holds what does not
+change during one relaxation (radii, Hertz constants, the walls) and a
+Verlet neighbour list reused across evaluations.  Its methods are the
+callables ``gma.pma.minimize`` takes (flat position vectors, 3 dofs per
+particle) plus ``relax``, ``tangent`` (the exact tangent from the Hessian)
+and ``measure`` (energies, wall forces and stress, contact records).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gma import geometry
+from gma.pma import kernel
+from gma.pma.minimize import Factor, factorize, minimize
+
+# Voigt weights: e_k are tensor components, so d2E/de_k de_l = w_k w_l C_kl V
+# with C the tensor-component Voigt matrix (C44 = C2323).
+VOIGT_WEIGHTS = np.array([1.0, 1.0, 1.0, 2.0, 2.0, 2.0])
+
+
+def to_voigt(K: np.ndarray, volume: float) -> np.ndarray:
+    """(6, 6) Pa: C_kl = K_kl / (w_k w_l V) for K = d2E/de_k de_l (J)."""
+    return K / np.outer(VOIGT_WEIGHTS, VOIGT_WEIGHTS) / volume
+
+
+@dataclass
+class Tangent:
+    """Exact tangent at an equilibrium: C = (Phi_ee - Xi^T H^-1 Xi) / V, Voigt (6, 6) Pa.
+
+    ``affine`` = Phi_ee / V (prestress terms included), ``nonaffine`` =
+    Xi^T H^-1 Xi / V (subtracted), ``hessian`` = affine - nonaffine.  Rattlers
+    and their contacts are excluded.  ``flags``: 'unjammed' (no load-bearing
+    network: C = 0), 'hessian_not_positive_definite', 'near_singular'.
+    """
+
+    hessian: np.ndarray
+    affine: np.ndarray
+    nonaffine: np.ndarray
+    n_network: int
+    n_rattlers: int
+    volume: float
+    flags: list = field(default_factory=list)
+    seconds: float = 0.0
+    factor: object = None
+
+
+class System:
+    """Spheres between planar walls (see the module docstring).
+
+    radii (N,) m; law kernel.Law; wall_points, wall_normals (6, 3); centre (3,)
+    m, the point the affine maps are taken about.  ``skin`` (m) of the
+    neighbour list, 0.4 R by default; ``force_ref`` = (n_H, R) of the residual
+    measure (gma.geometry.residual).
+    """
+
+    def __init__(self, radii, law: kernel.Law, wall_points, wall_normals, centre, skin=None):
+        self.radii = np.asarray(radii, dtype=float)
+        self.n = len(self.radii)
+        self.law = law
+        self.radius = float(np.max(self.radii)) if self.n else 0.0
+        self.skin = 0.4 * self.radius if skin is None else float(skin)
+        self.nlist = kernel.NeighbourList(self.skin)
+        self.set_walls(wall_points, wall_normals, centre)
+        self.evaluations = 0
+
+    def set_walls(self, wall_points, wall_normals, centre) -> None:
+        self.wall_points = np.asarray(wall_points, dtype=float)
+        self.wall_normals = np.asarray(wall_normals, dtype=float)
+        self.centre = np.asarray(centre, dtype=float)
+        self._cache_x = None
+
+    # --- contacts, cached on the last position vector ---
+
+    def contacts(self, x) -> kernel.Contacts:
+        x = np.asarray(x, dtype=float).reshape(self.n, 3)
+        if self._cache_x is not None and np.array_equal(x, self._cache_x):
+            return self._cache_c
+        pairs = self.nlist.get(x, self.radii)
+        c = kernel.find_contacts(x, self.radii, pairs, self.wall_points, self.wall_normals)
+        self._cache_x = x.copy()
+        self._cache_c = c
+        self._cache_rat = None
+        return c
+
+    def rattlers(self, x) -> np.ndarray:
+        c = self.contacts(x)
+        if self._cache_rat is None:
+            self._cache_rat = kernel.rattlers(c)
+        return self._cache_rat
+
+    # --- the minimiser's callables (flat vectors) ---
+
+    def fun(self, xf):
+        c = self.contacts(xf)
+        self.evaluations += 1
+        epp, epw = kernel.energies(c, self.law)
+        return epp + epw, kernel.gradient(c, self.law).ravel()
+
+    def hess(self, xf, dofs):
+        c = self.contacts(xf)
+        free = np.asarray(dofs).reshape(self.n, 3).all(axis=1)
+        return kernel.hessian(c, self.law, free=free)
+
+    def split(self, xf):
+        c = self.contacts(xf)
+        rat = self.rattlers(xf)
+        engaged = np.zeros(self.n, dtype=bool)
+        engaged[c.i] = engaged[c.j] = True
+        engaged[c.wp] = True
+        newton = engaged & ~rat
+        jacobi = engaged & rat
+        return np.repeat(newton, 3), np.repeat(jacobi, 3)
+
+    def contact_force_list(self, c) -> np.ndarray:
+        f, fw = kernel.contact_forces(c, self.law)
+        return np.concatenate([f, fw])
+
+    def residual(self, xf, g) -> float:
+        c = self.contacts(xf)
+        return geometry.residual(np.asarray(g).reshape(-1, 3), self.law.n_pp, self.radius,
+                                 self.contact_force_list(c))
+
+    def relax(self, x0, tol: float, max_iterations: int = 500, factor=None, **kw):
+        """Minimise the energy from positions x0 (N, 3): a MinimizeResult (x flat)."""
+        kw.setdefault("max_step", 0.25 * self.radius)
+        return minimize(self.fun, self.hess, np.asarray(x0, dtype=float).ravel(), self.residual,
+                        tol, max_iterations=max_iterations, split=self.split, block=3,
+                        factor=factor, **kw)
+
+    # --- the exact tangent ---
+
+    def tangent(self, x, volume: float, shear_mode: str = "tilt") -> Tangent:
+        import time
+        t0 = time.perf_counter()
+        c = self.contacts(x)
+        rat = kernel.rattlers(c)
+        net = ~rat
+        flags = []
+        if not net.any():
+            z = np.zeros((6, 6))
+            return Tangent(z, z.copy(), z.copy(), 0, int(rat.sum()), volume, ["unjammed"],
+                           time.perf_counter() - t0)
+        ppm, pwm = kernel.network_masks(c, rat)
+        sd = kernel.strain_derivatives(c, self.law, np.asarray(x).reshape(self.n, 3), self.centre,
+                                       self.wall_points, self.wall_normals, shear_mode, ppm, pwm)
+        H = kernel.hessian(c, self.law, free=net, pp_mask=ppm, pw_mask=pwm)
+        Xi = sd.xi[net].reshape(-1, 6)
+        fac = Factor(H, np.repeat(net, 3), 0.0)
+        fac.mu = 0.0
+        if fac.negative != 0:
+            flags.append("hessian_not_positive_definite")
+        if fac.min_pivot_ratio < 1e-12:
+            flags.append("near_singular")
+        Z = fac.solve(Xi)
+        Kna = Xi.T @ Z
+        Kna = 0.5 * (Kna + Kna.T)
+        aff = to_voigt(sd.phi_ee, volume)
+        nonaff = to_voigt(Kna, volume)
+        return Tangent(aff - nonaff, aff, nonaff, int(net.sum()), int(rat.sum()), volume, flags,
+                       time.perf_counter() - t0, fac)
+
+    # --- measurements ---
+
+    def measure(self, x, volume: float) -> dict:
+        """Energies (J), wall forces (6, 3) N, stress (3, 3) Pa and contact records of x."""
+        x = np.asarray(x, dtype=float).reshape(self.n, 3)
+        c = self.contacts(x)
+        epp, epw = kernel.energies(c, self.law)
+        f, fw = kernel.contact_forces(c, self.law)
+        wf = kernel.wall_forces(c, self.law)
+        pts = kernel.wall_contact_points(c, x)
+        on_wall = -fw[:, None] * c.normal
+        sigma = geometry.wall_stress(on_wall, pts, volume)
+        _, _, k = kernel._law(self.law.n_pp, c.g)
+        _, _, kw = kernel._law(self.law.n_pw, c.h)
+        record = {
+            "id1": np.concatenate([c.i, c.wp]).astype(np.int64),
+            "id2": np.concatenate([c.j, -1 - c.ww]).astype(np.int64),
+            "branch": np.concatenate([c.l, -c.dist[:, None] * c.normal]).reshape(-1, 3),
+            "normal": np.concatenate([c.u, -c.normal]).reshape(-1, 3),
+            "overlap": np.concatenate([c.g, c.h]),
+            "kn": np.concatenate([k, kw]),
+            "fn": np.concatenate([f, fw]),
+            "is_wall": np.concatenate([np.zeros(c.n_pp, bool), np.ones(c.n_pw, bool)]),
+        }
+        g = kernel.gradient(c, self.law)
+        return {
+            "energy_pp": epp, "energy_pw": epw, "energy": epp + epw,
+            "wall_forces": wf, "sigma": sigma, "contacts": record,
+            "residual": geometry.residual(g, self.law.n_pp, self.radius,
+                                          np.concatenate([f, fw])),
+            "max_overlap": float(max(np.max(c.g, initial=0.0), np.max(c.h, initial=0.0))),
+            "min_wall_distance": float(np.min(kernel.wall_distances(
+                x, self.wall_points, self.wall_normals), initial=np.inf)),
+            "n_pp": c.n_pp, "n_pw": c.n_pw,
+        }
+
+
+def evaluate_state(positions, radii, wall_points, wall_normals, law: kernel.Law, volume=None,
+                   centre=None) -> dict:
+    """Energy (pp, pw), wall forces and wall stress of a configuration (no relaxation).
+
+    ``volume`` defaults to the volume of the parallelepiped the six walls bound.
+    """
+    wall_points = np.asarray(wall_points, dtype=float)
+    wall_normals = np.asarray(wall_normals, dtype=float)
+    if centre is None:
+        centre = wall_points.mean(axis=0)
+    if volume is None:
+        A = np.column_stack([wall_points[2 * a + 1] - wall_points[2 * a] for a in range(3)])
+        volume = geometry.volume(A)
+    s = System(radii, law, wall_points, wall_normals, centre)
+    return s.measure(positions, float(volume))
+
+
+def state_from_contacts_npz(path, scene=None, young=None, poisson=None, wall_law="box") -> dict:
+    """Recompute a contacts/step_NNNN.npz state (either engine's) with this kernel.
+
+    The material comes from ``scene`` (a Scene or a scene path) or from
+    ``young`` and ``poisson``.  Returns evaluate_state's dict plus 'file' (the
+    arrays read).
+    """
+    with np.load(path, allow_pickle=False) as z:
+        data = {k: z[k] for k in z.files}
+    radii = data["radii"]
+    if scene is not None:
+        if not hasattr(scene, "material"):
+            from gma import scene as scene_mod
+            scene = scene_mod.load(scene)
+        law = kernel.Law.from_scene(scene)
+    else:
+        if young is None or poisson is None:
+            raise ValueError("state_from_contacts_npz: pass scene= or young= and poisson=")
+        law = kernel.Law.from_material(young, poisson, float(np.max(radii)), wall_law)
+    out = evaluate_state(data["positions"], radii, data["wall_points"], data["wall_normals"], law,
+                         volume=float(data["volume"]))
+    out["file"] = data
+    return out
