@@ -10,6 +10,10 @@ Input: a dict of numpy arrays, one entry per contact (Nc contacts)::
     fn         (Nc,) N       normal force
     is_wall    (Nc,) bool
 
+Directions are n = l/|l| from the branch vector (for spheres and walls this is
+the contact normal); ``normal``, ``overlap``, ``fn``, ``id1``, ``id2`` are
+not needed by the estimates.
+
 Which contacts count: particle-particle contacts with kn > 0 (walls are
 excluded unless ``include_walls=True``; contacts with kn <= 0 carry no force
 and would have infinite compliance, they are dropped and counted in

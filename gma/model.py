@@ -116,8 +116,11 @@ class TIParams:
 
 
 class ComplianceParts(NamedTuple):
-    """S = s_s G + (s_n - s_s) H (6,6 each, Voigt with engineering shear, times Pa -> 1/Pa
-    when multiplied by s in 1/Pa), and v = Voigt(Nhat) (6,), the exact null vector of G - H."""
+    """Parts of the compliance: ``S = s_s G + (s_n - s_s) H`` (1/Pa) with s_n = 1/Kn, s_s = 1/Ks.
+
+    G, H: (6,6) dimensionless Voigt matrices (engineering shear); v: (6,) Voigt(Nhat),
+    the exact null vector of G - H (Nhat = N / l^2 rho_c, dimensionless).
+    """
 
     G: np.ndarray
     H: np.ndarray
