@@ -1,0 +1,6 @@
+"""Scripts run inside YADE (``yade -n -x yade_scripts/<script>.py ...``) and their shared module.
+
+``yadelib`` imports YADE only inside the functions that need it, so its pure
+numpy parts (wall layout, record quantities, checks) import and are tested in
+the project's virtual environment as well.
+"""

@@ -1,0 +1,264 @@
+"""Quasi-static die compaction of a scene's packing in YADE, with probes; writes the run record.
+
+Run (what ``make compact ENGINE=yade`` does)::
+
+    yade -n -x [-jN] yade_scripts/compact.py --scene scenes/<s>.toml \
+        --packing runs/<s>/packing.npz --out runs/<s>/yade [--threads N]
+
+Arguments after the script name reach ``sys.argv`` unchanged under ``yade -x``.
+The number of OpenMP threads is fixed when YADE starts: if ``--threads`` (or,
+without it, ``scene.yade.threads``) differs from YADE's ``-j``, the script
+restarts YADE once with the right ``-j``.
+
+Loading path: the steps of ``scene.compaction_steps()``; the top wall moves
+down (gma.geometry.compaction_box), the lateral walls stay.  Each increment
+maps the particles affinely into the new box (``yade.affine_premap``), moves
+the walls and relaxes with the walls fixed until the equilibrium residual
+(gma.geometry.residual) is below ``yade.tolerance``, checked every
+``yade.check_every`` steps, at most ``yade.max_steps`` steps (then the row says
+converged = 0).  At a probe point (``scene.probe_steps()``) the state is
+saved, every perturbation of the probe set is applied at +h (and -h for the
+central scheme) to box and particles, relaxed, recorded in probes.csv and the
+state restored.
+
+Order of writes per step: contacts npz (step 0 and probe points), probe rows,
+checkpoint state/step_NNNN.yade.gz, then the steps.csv row, which commits the
+step.  Rerunning after an interruption (even SIGKILL) resumes from the last
+committed step's checkpoint; checkpoints of older non-probe steps are removed.
+Ends by touching ``<out>/complete`` and writing the timings into meta.json.
+
+Exit codes: 0 done, 2 bad input (scene, packing, unsupported effect: nothing
+simulated), 3 divergence (the record stays intact up to the last good step).
+"""
+import argparse
+import math
+import os
+import sys
+import time
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(sys.argv[0])))
+if REPO not in sys.path:
+    sys.path.insert(0, REPO)
+
+import numpy as np  # noqa: E402
+
+
+def parse(argv):
+    p = argparse.ArgumentParser(prog="yade -n -x yade_scripts/compact.py", description=__doc__.split("\n")[0])
+    p.add_argument("--scene", required=True, help="scene TOML file")
+    p.add_argument("--packing", required=True, help="packing npz (gma.packing)")
+    p.add_argument("--out", required=True, help="run record directory (runs/<scene>/yade)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="OpenMP threads (default: scene.yade.threads); YADE is restarted with -jN "
+                        "if it runs with another count")
+    p.add_argument("--stop-after", type=int, default=None,
+                   help="stop (exit 0, no 'complete') after committing this step (tests, studies)")
+    return p.parse_args(argv)
+
+
+def fail(code, msg):
+    print(f"compact.py: error: {msg}", file=sys.stderr, flush=True)
+    sys.stdout.flush()
+    raise SystemExit(code)
+
+
+def reexec_with_threads(threads):
+    """Restart YADE with -j<threads> (OpenMP threads are fixed at start)."""
+    if os.environ.get("GMA_YADE_REEXEC"):
+        return False
+    os.environ["GMA_YADE_REEXEC"] = "1"
+    argv = ["yade", "-n", "-x", f"-j{threads}", sys.argv[0]] + sys.argv[1:]
+    print(f"compact.py: YADE runs with {O.numThreads} thread(s), {threads} wanted: restarting as "
+          f"{' '.join(argv)}", flush=True)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.execvp("yade", argv)
+    return True
+
+
+def fmt_time(s):
+    s = max(0.0, float(s))
+    if s < 90:
+        return f"{s:.0f} s"
+    if s < 5400:
+        return f"{s / 60:.1f} min"
+    return f"{s / 3600:.1f} h"
+
+
+def timings(prev, seconds, relax, probes, dem_steps):
+    """Totals over every invocation of a run: prev (meta's timings at start) + this one's."""
+    out = {"seconds_total": prev.get("seconds_total", 0.0) + seconds,
+           "seconds_relax": prev.get("seconds_relax", 0.0) + relax,
+           "seconds_probes": prev.get("seconds_probes", 0.0) + probes,
+           "dem_steps": int(prev.get("dem_steps", 0)) + int(dem_steps),
+           "invocations": int(prev.get("invocations", 0)) + 1}
+    out["seconds_relax_and_probes"] = out["seconds_relax"] + out["seconds_probes"]
+    return out
+
+
+def main(argv):
+    args = parse(argv)
+    from gma import geometry, record
+    from gma import scene as scene_mod
+    from gma.conventions import PROBE_SETS
+    from gma.packing import load_packing
+    from yade_scripts import yadelib
+    import yade.config
+
+    # --- inputs, checked before anything is simulated ---
+    try:
+        sc = scene_mod.load(args.scene)
+        yadelib.check_supported(sc)
+    except (scene_mod.SceneError, yadelib.UnsupportedEffect) as exc:
+        fail(2, f"{args.scene}: {exc}; nothing was simulated")
+    try:
+        pk = load_packing(args.packing)
+    except Exception as exc:  # FileNotFoundError, PackingError
+        fail(2, f"{exc}; nothing was simulated")
+    box0 = tuple(sc.box0)
+    if len(pk.radii) != sc.particles.count or not np.allclose(pk.radii, sc.particles.radius, rtol=1e-12) \
+            or not np.allclose(pk.box, box0, rtol=1e-9):
+        fail(2, f"{args.packing}: {len(pk.radii)} spheres in box {list(pk.box)} do not match scene "
+                f"{sc.name} ({sc.particles.count} of radius {sc.particles.radius} in box {list(box0)}); "
+                f"rebuild it with `make packing SCENE={sc.name}`")
+    threads = args.threads if args.threads else sc.yade.threads
+    if O.numThreads != threads:
+        if not reexec_with_threads(threads):
+            print(f"compact.py: warning: running with {O.numThreads} threads ({threads} wanted)",
+                  flush=True)
+
+    path = sc.compaction_steps()
+    probe_steps = set(sc.probe_steps())
+    perturbations = PROBE_SETS[sc.probes.set]
+    n_probe_pts = len(probe_steps)
+    n_signs = len(yadelib.probe_signs(sc.probes.scheme))
+    version = yade.config.version
+
+    try:
+        rec = record.RecordWriter(args.out, engine="yade", scene=sc, resume=True,
+                                  engine_version=version, effects=yadelib.effects(sc),
+                                  engines_used=list(yadelib.ENGINES))
+    except record.RecordError as exc:
+        fail(2, str(exc))
+    out = rec.run_dir
+    complete = out / "complete"
+    last = rec.last_step()
+    if last is not None and int(last["step"]) == len(path) - 1 and complete.exists():
+        print(f"{out}: complete already ({len(path)} steps); nothing to do", flush=True)
+        return
+
+    t_run = time.time()
+    prev_t = dict(rec.meta.get("timings", {}))  # a copy: write_meta updates the live dict
+    sim = yadelib.Sim(sc)
+    if last is None:
+        A, c = geometry.compaction_box(box0, 0.0)
+        sim.build(pk.positions, A, c)
+        first = 0
+        print(f"{sc.name}: {sc.particles.count} spheres, {len(path)} steps to eps33 = {path[-1]}, "
+              f"{n_probe_pts} probe points x {len(perturbations) * n_signs} probes, "
+              f"{O.numThreads} thread(s), YADE {version}", flush=True)
+    else:
+        k = int(last["step"])
+        ck = rec.state_path(k, ".yade.gz")
+        if not ck.exists():
+            fail(2, f"{out}: step {k} is committed but its checkpoint {ck} is missing; "
+                    f"delete the run directory to start over")
+        sim.load(ck)
+        first = k + 1
+        print(f"{sc.name}: resuming after step {k} (eps33 = {path[k]}) from {ck}", flush=True)
+    rec.write_meta(engine_version=version, effects=yadelib.effects(sc),
+                   engines_used=sim.engines_used(), functors=sim.functors_used(),
+                   wall_thickness=sim.thickness, threads=int(O.numThreads),
+                   solver={"damping": sc.yade.damping, "timestep_safety": sc.yade.timestep_safety,
+                           "tolerance": sc.yade.tolerance, "check_every": sc.yade.check_every,
+                           "max_steps": sc.yade.max_steps, "affine_premap": sc.yade.affine_premap,
+                           "measure": "forces and overlaps after one step with the integrator "
+                                      "dead (positions unchanged)"})
+
+    dem0 = O.iter
+    t_relax = 0.0
+    t_probe = 0.0
+    n_probed = sum(1 for s in probe_steps if s < first)
+    probed_here = 0
+    for k in range(first, len(path)):
+        t_step = time.time()
+        eps = path[k]
+        A1, c1 = geometry.compaction_box(box0, eps)
+        where = f"step {k} (eps33 = {eps:.4f})"
+        try:
+            if k > 0 and sc.yade.affine_premap:
+                sim.set_positions(yadelib.box_map(sim.A, sim.c, A1, c1, sim.positions()))
+            sim.place_walls(A1, c1)
+            st, info = sim.relax(where)
+        except yadelib.Divergence as exc:
+            fail(3, f"{exc}; the record is intact up to step {k - 1}")
+        t_relax += info["seconds"]
+        is_probe = k in probe_steps
+        if is_probe or k == 0:
+            rec.write_contacts(k, {**st.arrays, "eps33": eps, "step": k})
+        ck = rec.state_path(k, ".yade.gz")
+        sim.save(ck)
+        sig = st.q["sigma"]
+        print(f"{where}: {info['iterations']} steps, {info['seconds']:.1f} s, residual "
+              f"{st.residual:.1e}{'' if info['converged'] else ' (NOT CONVERGED: max_steps)'}, "
+              f"E = {st.energy:.4e} J, sigma33 = {sig[2, 2]:.4e} Pa, "
+              f"contacts {st.q['n_contacts']}+{st.q['n_wall_contacts']}", flush=True)
+        probe_s = 0.0
+        if is_probe:
+            n_probed += 1
+            probed_here += 1
+            tp = time.time()
+            try:
+                yadelib.run_probes(sim, ck, k, perturbations, sc.probes.magnitude, sc.probes.scheme,
+                                   sc.probes.shear_mode,
+                                   f"probe point {n_probed} of {n_probe_pts} (step {k})",
+                                   on_row=lambda row: rec.append_probes([row]),
+                                   progress=lambda m: print(m, flush=True))
+            except yadelib.Divergence as exc:
+                fail(3, f"{exc}; the record is intact up to step {k - 1}")
+            probe_s = time.time() - tp
+            t_probe += probe_s
+        row = yadelib.step_row(k, eps, A1, st.q, {
+            "rel_density": sc.particle_volume / st.q["volume"],
+            "seconds": time.time() - t_step, "converged": int(info["converged"]),
+            "iterations": info["iterations"], "probe_point": int(is_probe),
+            "relax_seconds": info["seconds"], "probe_seconds": probe_s, "dt": float(O.dt),
+            "kinetic": sim.kinetic()})
+        rec.append_step(row)
+        # keep the checkpoints of probe points and of the last committed step
+        if k > 0 and (k - 1) not in probe_steps:
+            old = rec.state_path(k - 1, ".yade.gz")
+            if old.exists():
+                old.unlink()
+        # progress and time left (per-step cost grows with the load; a rough guide)
+        el = time.time() - t_run
+        done = k - first + 1
+        left_steps = len(path) - 1 - k
+        left_pts = n_probe_pts - n_probed
+        per_pt = t_probe / probed_here if probed_here else 0.0
+        per_step = t_relax / done
+        if is_probe:
+            print(f"  probe point {n_probed} of {n_probe_pts} done in {fmt_time(probe_s)} "
+                  f"({probe_s / (len(perturbations) * n_signs):.1f} s per probe)", flush=True)
+        print(f"  eps33 {eps:.4f} of {path[-1]}: {fmt_time(el)} so far, about "
+              f"{fmt_time(left_steps * per_step + left_pts * per_pt)} left", flush=True)
+        rec.write_meta(timings=timings(prev_t, time.time() - t_run, t_relax, t_probe, O.iter - dem0))
+        if args.stop_after is not None and k >= args.stop_after:
+            print(f"stopped after step {k} (--stop-after)", flush=True)
+            return
+
+    tm = timings(prev_t, time.time() - t_run, t_relax, t_probe, O.iter - dem0)
+    tm.update({"steps_per_second": tm["dem_steps"] / tm["seconds_relax_and_probes"]
+               if tm["seconds_relax_and_probes"] > 0 else 0.0,
+               "threads": int(O.numThreads)})
+    import csv
+    with open(out / "steps.csv") as fh:
+        nc = sum(1 for r in csv.DictReader(fh) if r.get("converged") == "0")
+    rec.write_meta(timings=tm, not_converged_steps=nc)
+    complete.touch()
+    print(f"{out}: complete, {len(path)} steps, {fmt_time(tm['seconds_total'])}, {tm['dem_steps']} DEM "
+          f"steps", flush=True)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
