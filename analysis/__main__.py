@@ -1,0 +1,50 @@
+"""Command line: ``python -m analysis report SCENE [--runs ROOT ...] [--out reports]``.
+
+Writes reports/<scene>/report.md, report.html (self-contained, figures
+embedded) and the PNG figures, from runs/<scene>/<engine>/ (engine yade and
+pma), their fit.csv, runs/<scene>/pma/tangent.csv and reports/<scene>/study.csv
+when present.  Several --runs roots (or runs/<scene>-seed<k>/ directories)
+form an ensemble whose spread the figures show as bands.  A missing record
+or table is stated in the report; the exit status is 0 whenever a report
+was written.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def _report(args) -> int:
+    from analysis.report import build_report
+
+    res = build_report(args.scene, runs=args.runs, out=args.out)
+    print(f"{res['md']}")
+    print(f"{res['html']}")
+    print(f"{len(res['figures'])} figures: " + ", ".join(p.name for p in res["figures"].values()))
+    for m in res["missing"]:
+        print(f"missing: {m}")
+    counts: dict = {}
+    for item in res["claims"]:
+        for o in item["outcomes"].values():
+            counts[o.verdict] = counts.get(o.verdict, 0) + 1
+    print("claims (engine verdicts): " + ", ".join(f"{v} {k}" for k, v in counts.items()))
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m analysis", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("report", help="write reports/<scene>/report.md and report.html")
+    p.add_argument("scene", help="scene name (the run directory is <runs>/<scene>/)")
+    p.add_argument("--runs", nargs="+", default=["runs"],
+                   help="run roots (default: runs); <root>/<scene> and <root>/<scene>-seed<k> "
+                        "of every root are read, the first found is the primary run")
+    p.add_argument("--out", default="reports", help="reports root (default: reports)")
+    p.set_defaults(func=_report)
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,535 @@
+"""The paper's claims, each a function of one engine's run returning value, verdict and why.
+
+Every claim is tested on the primary run of each engine (analysis.data) with
+a stated threshold; the thresholds are the named constants below, each with
+its reason.  Verdicts: HOLDS, FAILS ("does not hold") or UNTESTABLE ("not
+testable here", with the reason: a missing file, a scene that does not reach
+the paper's stage, ...).
+
+Nothing here computes physics: the stresses are finite differences of the
+recorded energies (analysis.data), the distributions are evaluated with
+gma.distribution, and the compliance forms come from gma.model.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import pandas as pd
+
+from analysis.data import EngineRun, path_energy_stress, probe_energy_stress
+
+HOLDS = "holds"
+FAILS = "does not hold"
+UNTESTABLE = "not testable here"
+
+# --- thresholds (with the reason) ----------------------------------------------------------
+#: sigma_33 walls vs energy: 2 % relative.  The central probe difference has an O(h^2)
+#: truncation error (~1e-8 relative at h = 1e-4) and the energy noise of a relaxation to the
+#: scene tolerance is far below that; 2 % leaves room for the wall force of a not fully
+#: relaxed state (YADE) and is still far tighter than "perfect agreement" read off a plot.
+STRESS_REL_TOL = 0.02
+#: Points with |sigma_wall| below this fraction of the largest are skipped (unjammed, the
+#: relative difference of two near-zero numbers means nothing).
+STRESS_FLOOR = 1e-3
+#: Along the path the difference is a central difference over the compaction increment
+#: (O(increment^2) of a stress that grows like eps^1.5): 5 %.
+PATH_REL_TOL = 0.05
+#: "almost equal" couplings: (max - min) / mean of C12, C13, C23 at every probe point.
+COUPLING_SPREAD_TOL = 0.10
+#: "very close to zero" shear: max(C44, C55, C66) / max(C11, C22, C33) at every probe point.
+SHEAR_RATIO_TOL = 0.10
+#: Monotonic: no step against the trend larger than this many combined standard deviations
+#: (sd_ columns), or, without them, than this fraction of the value.
+MONOTONIC_SD = 2.0
+MONOTONIC_REL = 0.01
+#: The asymptotes at the densest point: a20 within 0.05 of -0.50 and a40 within 0.2 of 2.00
+#: (10 % of each target's magnitude).
+A20_TARGET, A20_TOL = -0.50, 0.05
+A40_TARGET, A40_TOL = 2.00, 0.20
+#: The minimum of xi over 0..90 degrees from axis 3 within 10 degrees of 45.
+XI_MIN_TARGET_DEG, XI_MIN_TOL_DEG = 45.0, 10.0
+#: Relative density at the paper's stages: within 0.01 (the paper gives two digits).
+DENSITY_TOL = 0.01
+PAPER_RHO0 = 0.58
+DENSITY_STAGES = {"density_0": (0.0, 0.58), "density_26": (0.26, 0.89), "density_41": (0.41, 0.99)}
+#: A recorded step within this much of the paper's eps33 counts as that stage.
+STAGE_EPS_TOL = 2.6e-3
+#: Positivity: the exact minimum over the sphere of 4 pi xi (and 4 pi xi') >= -1e-9 (round-off).
+POSITIVITY_TOL = 1e-9
+#: Printed closed form against the integral form: both exact, so 1e-6 relative is generous
+#: for round-off and far below any typo.
+CLOSED_FORM_TOL = 1e-6
+#: "accurately predicts": the fitted normal and coupling components within 10 % of the probes.
+FIT_TOL = 0.10
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """One engine's result for one claim: the measured value (text), the verdict, the reason."""
+
+    value: str
+    verdict: str
+    why: str
+
+
+@dataclass(frozen=True)
+class Claim:
+    key: str
+    paper: str          # what the paper says
+    test: str           # how it is tested here, with the threshold
+    check: Callable[[EngineRun], Outcome]
+
+
+def _fmt(x: float, digits: int = 3) -> str:
+    if x is None or not np.isfinite(x):
+        return "n/a"
+    return f"{x:.{digits}g}"
+
+
+def _need_record(run: EngineRun) -> Outcome | None:
+    if not run.has_record:
+        return Outcome("n/a", UNTESTABLE, f"no {run.label} run record")
+    return None
+
+
+def _need_fit(run: EngineRun, cols=()) -> Outcome | None:
+    if not run.has_fit:
+        return Outcome("n/a", UNTESTABLE, f"no {run.label} fit table (run `make fit "
+                       f"ENGINE={run.engine}`)")
+    missing = [c for c in cols if c not in run.fit.columns]
+    if missing:
+        return Outcome("n/a", UNTESTABLE, f"fit.csv lacks {missing}")
+    return None
+
+
+def _fit_rows(run: EngineRun, cols) -> pd.DataFrame:
+    f = run.fit.sort_values("eps33")
+    ok = np.all(np.isfinite(f[list(cols)].to_numpy(float)), axis=1)
+    return f[ok]
+
+
+# --- sigma_33 -------------------------------------------------------------------------------
+def check_stress(run: EngineRun) -> Outcome:
+    miss = _need_record(run)
+    if miss:
+        return miss
+    pr = probe_energy_stress(run.steps, run.probes)
+    pa = path_energy_stress(run.steps)
+    parts, verdict, why = [], UNTESTABLE, "no probe '33' rows and fewer than two steps"
+    if len(pa):
+        big = pa["sigma_wall"].abs().max()
+        sel = pa[pa["sigma_wall"].abs() > STRESS_FLOOR * big] if big > 0 else pa.iloc[:0]
+        sel = sel.iloc[1:-1] if len(sel) > 2 else sel       # the ends are one-sided differences
+        if len(sel):
+            rel_path = float(((sel["sigma_path"] - sel["sigma_wall"]).abs()
+                              / sel["sigma_wall"].abs()).max())
+            parts.append(f"path: max {_fmt(100 * rel_path, 2)} % over {len(sel)} steps")
+            verdict = HOLDS if rel_path <= PATH_REL_TOL else FAILS
+            why = (f"along the path (dE/deps33 / V0, central differences) within "
+                   f"{PATH_REL_TOL:.0%}" if verdict == HOLDS else
+                   f"along the path the difference reaches {rel_path:.1%} > {PATH_REL_TOL:.0%}")
+    if len(pr):
+        big = pr["sigma_wall"].abs().max()
+        sel = pr[pr["sigma_wall"].abs() > STRESS_FLOOR * big] if big > 0 else pr.iloc[:0]
+        if len(sel):
+            rel = ((sel["sigma_energy"] - sel["sigma_wall"]).abs() / sel["sigma_wall"].abs())
+            worst = float(rel.max())
+            at = float(sel.loc[rel.idxmax(), "eps33"])
+            parts.insert(0, f"probes ({sel['scheme'].iloc[0]}): max {_fmt(100 * worst, 2)} % "
+                            f"(eps33 = {at:.3f}) over {len(sel)} points")
+            verdict = HOLDS if worst <= STRESS_REL_TOL else FAILS
+            why = (f"every probe point within {STRESS_REL_TOL:.0%}" if verdict == HOLDS else
+                   f"probe point eps33 = {at:.3f} differs by {worst:.1%} > {STRESS_REL_TOL:.0%}")
+            if sel["scheme"].iloc[0] == "one-sided":
+                why += " (one-sided difference: biased by C33 h / 2)"
+        elif verdict == UNTESTABLE:
+            why = "no probe point carries load"
+    return Outcome("; ".join(parts) or "n/a", verdict, why)
+
+
+# --- the stiffness components ------------------------------------------------------------
+def check_coupling(run: EngineRun) -> Outcome:
+    cols = ("C12", "C13", "C23")
+    miss = _need_fit(run, cols)
+    if miss:
+        return miss
+    f = _fit_rows(run, cols)
+    c = f[list(cols)].to_numpy(float)
+    mean = c.mean(axis=1)
+    ok = mean > 0
+    if not ok.any():
+        return Outcome("n/a", UNTESTABLE, "no probe point with positive coupling stiffness")
+    spread = (c.max(axis=1) - c.min(axis=1))[ok] / mean[ok]
+    k = int(np.argmax(spread))
+    worst, at = float(spread[k]), float(f["eps33"].to_numpy()[ok][k])
+    value = f"max spread {_fmt(100 * worst, 2)} % (eps33 = {at:.3f}), median " \
+            f"{_fmt(100 * float(np.median(spread)), 2)} %"
+    if worst <= COUPLING_SPREAD_TOL:
+        return Outcome(value, HOLDS, f"spread within {COUPLING_SPREAD_TOL:.0%} at all "
+                       f"{int(ok.sum())} points")
+    return Outcome(value, FAILS, f"spread {worst:.1%} > {COUPLING_SPREAD_TOL:.0%} at eps33 = "
+                   f"{at:.3f}")
+
+
+def check_shear(run: EngineRun) -> Outcome:
+    cols = ("C11", "C22", "C33", "C44", "C55", "C66")
+    miss = _need_fit(run, cols)
+    if miss:
+        return miss
+    f = _fit_rows(run, cols)
+    normal = f[["C11", "C22", "C33"]].to_numpy(float).max(axis=1)
+    shear = f[["C44", "C55", "C66"]].to_numpy(float).max(axis=1)
+    ok = normal > 0
+    if not ok.any():
+        return Outcome("n/a", UNTESTABLE, "no probe point with positive normal stiffness")
+    ratio = shear[ok] / normal[ok]
+    k = int(np.argmax(ratio))
+    worst, at = float(ratio[k]), float(f["eps33"].to_numpy()[ok][k])
+    value = f"max shear / max normal = {_fmt(worst)} (eps33 = {at:.3f})"
+    if worst <= SHEAR_RATIO_TOL:
+        return Outcome(value, HOLDS, f"below {SHEAR_RATIO_TOL:g} at all {int(ok.sum())} points")
+    return Outcome(value, FAILS, f"{worst:.3g} > {SHEAR_RATIO_TOL:g} at eps33 = {at:.3f}")
+
+
+# --- monotonic trends -----------------------------------------------------------------------
+def monotonic_violations(y, sd=None, direction: int = +1) -> tuple[int, float]:
+    """(count, worst) of steps of ``y`` against ``direction`` larger than the tolerance
+    (MONOTONIC_SD combined sd, else MONOTONIC_REL of |y|); worst in units of the tolerance."""
+    y = np.asarray(y, float)
+    if y.size < 2:
+        return 0, 0.0
+    d = direction * np.diff(y)
+    if sd is not None and np.isfinite(sd).all() and np.any(np.asarray(sd) > 0):
+        sd = np.asarray(sd, float)
+        tol = MONOTONIC_SD * np.sqrt(sd[1:] ** 2 + sd[:-1] ** 2)
+    else:
+        tol = MONOTONIC_REL * np.maximum(np.abs(y[1:]), np.abs(y[:-1]))
+    tol = np.maximum(tol, 1e-300)
+    bad = -d > tol
+    worst = float(np.max(-d / tol)) if bad.any() else 0.0
+    return int(bad.sum()), worst
+
+
+def _monotone(run: EngineRun, names, direction=+1) -> Outcome:
+    miss = _need_fit(run, names)
+    if miss:
+        return miss
+    f = _fit_rows(run, names)
+    if len(f) < 3:
+        return Outcome(f"{len(f)} points", UNTESTABLE, "fewer than three fitted probe points")
+    vals, fails = [], []
+    for p in names:
+        sd = f["sd_" + p].to_numpy(float) if "sd_" + p in f else None
+        n, worst = monotonic_violations(f[p].to_numpy(float), sd, direction)
+        vals.append(f"{p}: {_fmt(f[p].iloc[0])} -> {_fmt(f[p].iloc[-1])}, {n} falls")
+        if n:
+            fails.append(f"{p} falls {n} time(s) by more than the tolerance (worst "
+                         f"{worst:.1f}x)")
+    tol = f"{MONOTONIC_SD:g} sd" if all("sd_" + p in f for p in names) else \
+        f"{MONOTONIC_REL:.0%}"
+    if fails:
+        return Outcome("; ".join(vals), FAILS, "; ".join(fails))
+    return Outcome("; ".join(vals), HOLDS, f"no fall beyond {tol} over {len(f)} points")
+
+
+def check_k_monotonic(run: EngineRun) -> Outcome:
+    return _monotone(run, ("Kn", "Ks"))
+
+
+def check_a20p_monotonic(run: EngineRun) -> Outcome:
+    return _monotone(run, ("a20p",))
+
+
+def check_fabric_asymptote(run: EngineRun) -> Outcome:
+    names = ("a20", "a40")
+    miss = _need_fit(run, names)
+    if miss:
+        return miss
+    f = _fit_rows(run, names)
+    if not len(f):
+        return Outcome("n/a", UNTESTABLE, "no fitted point")
+    a20, a40, e = float(f["a20"].iloc[-1]), float(f["a40"].iloc[-1]), float(f["eps33"].iloc[-1])
+    value = f"at eps33 = {e:.3f}: a20 = {a20:.3f}, a40 = {a40:.3f}"
+    problems = []
+    if abs(a20 - A20_TARGET) > A20_TOL:
+        problems.append(f"a20 is {abs(a20 - A20_TARGET):.3f} from {A20_TARGET:.2f}")
+    if abs(a40 - A40_TARGET) > A40_TOL:
+        problems.append(f"a40 is {abs(a40 - A40_TARGET):.3f} from {A40_TARGET:.2f}")
+    mono = []
+    for p in names:
+        y = f[p].to_numpy(float)
+        sd = f["sd_" + p].to_numpy(float) if "sd_" + p in f else None
+        direction = 1 if y[-1] >= y[0] else -1
+        n, _ = monotonic_violations(y, sd, direction)
+        if n:
+            mono.append(f"{p} is not monotonic ({n} reversals)")
+    if e < 0.41 - STAGE_EPS_TOL:
+        return Outcome(value, UNTESTABLE, f"the run ends at eps33 = {e:.3f}, before the paper's "
+                       f"0.41" + ("; " + "; ".join(problems) if problems else ""))
+    if problems or mono:
+        return Outcome(value, FAILS, "; ".join(problems + mono))
+    return Outcome(value, HOLDS, f"within {A20_TOL} and {A40_TOL} of the targets, both monotonic")
+
+
+# --- the distributions ------------------------------------------------------------------------
+def xi_argmin_deg(a20: float, a40: float, n: int = 9001) -> float:
+    """Angle from axis 3 (degrees, 0..90) where xi(a20, a40) is smallest (gma.distribution)."""
+    from gma.distribution import Fabric, xi
+    th = np.linspace(0.0, math.pi / 2, n)
+    return float(np.degrees(th[int(np.argmin(xi(th, 0.0, Fabric.ti(a20, a40))))]))
+
+
+def check_xi_min_45(run: EngineRun) -> Outcome:
+    names = ("a20", "a40")
+    miss = _need_fit(run, names)
+    if miss:
+        return miss
+    f = _fit_rows(run, names)
+    if not len(f):
+        return Outcome("n/a", UNTESTABLE, "no fitted point")
+    from analysis.data import three_stages
+    angles = []
+    for i in three_stages(f):
+        angles.append((float(f.at[i, "eps33"]), xi_argmin_deg(f.at[i, "a20"], f.at[i, "a40"])))
+    value = ", ".join(f"{a:.0f} deg at eps33 = {e:.2f}" for e, a in angles)
+    e_last, a_last = angles[-1]
+    if abs(a_last - XI_MIN_TARGET_DEG) <= XI_MIN_TOL_DEG:
+        return Outcome(value, HOLDS, f"at the densest point the minimum is at {a_last:.0f} deg, "
+                       f"within {XI_MIN_TOL_DEG:g} deg of 45")
+    return Outcome(value, FAILS, f"at the densest point the minimum is at {a_last:.0f} deg, "
+                   f"more than {XI_MIN_TOL_DEG:g} deg from 45")
+
+
+def check_positive(run: EngineRun) -> Outcome:
+    names = ("a20", "a40", "a20p")
+    miss = _need_fit(run, names)
+    if miss:
+        return miss
+    from gma.distribution import ti_min, ti_min_p
+    f = _fit_rows(run, names)
+    if not len(f):
+        return Outcome("n/a", UNTESTABLE, "no fitted point")
+    m = np.asarray(ti_min(f["a20"].to_numpy(float), f["a40"].to_numpy(float)))
+    mp = np.asarray(ti_min_p(f["a20p"].to_numpy(float)))
+    value = f"min of 4 pi xi = {_fmt(float(m.min()))}, of 4 pi xi' = {_fmt(float(mp.min()))}"
+    bad = (m < -POSITIVITY_TOL) | (mp < -POSITIVITY_TOL)
+    if bad.any():
+        return Outcome(value, FAILS, f"negative somewhere at {int(bad.sum())} of {len(f)} points")
+    touch = (m < 1e-6) | (mp < 1e-6)
+    why = f"non-negative everywhere at all {len(f)} points (exact minimum, gma.distribution)"
+    if touch.any():
+        why += f"; zero somewhere at {int(touch.sum())} point(s): the positivity constraint " \
+               f"is active there"
+    return Outcome(value, HOLDS, why)
+
+
+# --- relative density ------------------------------------------------------------------------
+def _check_density(key: str) -> Callable[[EngineRun], Outcome]:
+    eps, target = DENSITY_STAGES[key]
+
+    def check(run: EngineRun) -> Outcome:
+        miss = _need_record(run)
+        if miss:
+            return miss
+        s = run.steps.sort_values("eps33")
+        rho0 = float(s["rel_density"].iloc[0]) if float(s["eps33"].iloc[0]) == 0.0 else \
+            float(run.meta.get("scene", {}).get("particles", {}).get("rel_density", math.nan))
+        k = int(np.argmin(np.abs(s["eps33"].to_numpy(float) - eps)))
+        e_k = float(s["eps33"].iloc[k])
+        if abs(e_k - eps) > STAGE_EPS_TOL:
+            return Outcome(f"run reaches eps33 = {float(s['eps33'].max()):.3f}", UNTESTABLE,
+                           f"no recorded step at eps33 = {eps:.2f}")
+        rho = float(s["rel_density"].iloc[k])
+        mass = PAPER_RHO0 / (1.0 - eps)
+        value = f"{rho:.3f} at eps33 = {e_k:.3f}"
+        if abs(rho0 - PAPER_RHO0) > DENSITY_TOL:
+            return Outcome(value, UNTESTABLE, f"the scene starts at {rho0:.3f}, not the paper's "
+                           f"{PAPER_RHO0}")
+        note = f"mass conservation with fixed lateral walls gives {PAPER_RHO0}/(1 - {eps:.2f}) " \
+               f"= {mass:.3f}"
+        if eps == 0.0:
+            note = "the initial density is a scene setting"
+        if abs(rho - target) <= DENSITY_TOL:
+            return Outcome(value, HOLDS, f"within {DENSITY_TOL} of {target}; {note}")
+        return Outcome(value, FAILS, f"{abs(rho - target):.3f} from the paper's {target}; {note}")
+
+    return check
+
+
+# --- the closed form ---------------------------------------------------------------------------
+def closed_form_differences(params: pd.DataFrame) -> dict:
+    """Max relative differences over the points of (Kn, Ks, a20, a40, a20p) between the
+    compliance forms of gma.model: 'printed' (paper's Eq. Eq-Sij-Trans) and 'closed' against
+    'quadrature' (the integral form).  Per Voigt entry |dS| / |S_quad| for entries above 1e-9
+    of the largest.  Also the entry and point of the worst printed difference.  Ks = 0 is
+    evaluated at Ks = 1e-6 Kn (the frictionless limit; S is infinite at Ks = 0)."""
+    from gma.model import TIParams, compliance, compliance_paper_printed
+
+    worst = {"printed": 0.0, "closed": 0.0, "entry": "", "eps33": math.nan, "n": 0,
+             "substituted": 0, "skipped": 0}
+    for _, r in params.iterrows():
+        ks = float(r["Ks"])
+        if ks <= 0:
+            ks = 1e-6 * float(r["Kn"])
+            worst["substituted"] += 1
+        try:
+            p = TIParams(float(r["Kn"]), ks, float(r["a20"]), float(r["a40"]), float(r["a20p"]))
+            sq = compliance(p, "quadrature")
+            sc = compliance(p, "closed")
+            sp = compliance_paper_printed(p)
+        except (ValueError, ArithmeticError, np.linalg.LinAlgError):
+            worst["skipped"] += 1
+            continue
+        scale = np.max(np.abs(sq))
+        if not np.isfinite(scale) or scale == 0:
+            worst["skipped"] += 1
+            continue
+        mask = np.abs(sq) > 1e-9 * scale
+        rel_p = np.where(mask, np.abs(sp - sq) / np.where(mask, np.abs(sq), 1.0), 0.0)
+        rel_c = np.where(mask, np.abs(sc - sq) / np.where(mask, np.abs(sq), 1.0), 0.0)
+        worst["n"] += 1
+        worst["closed"] = max(worst["closed"], float(rel_c.max()))
+        if rel_p.max() > worst["printed"]:
+            i, j = np.unravel_index(int(np.argmax(rel_p)), rel_p.shape)
+            worst["printed"] = float(rel_p.max())
+            worst["entry"] = f"S{i + 1}{j + 1}"
+            worst["eps33"] = float(r.get("eps33", math.nan))
+    return worst
+
+
+def check_closed_form(run: EngineRun) -> Outcome:
+    names = ("Kn", "Ks", "a20", "a40", "a20p")
+    miss = _need_fit(run, names)
+    if miss:
+        return miss
+    try:
+        import gma.model  # noqa: F401
+    except ImportError as exc:
+        return Outcome("n/a", UNTESTABLE, f"gma.model is not available ({exc})")
+    f = _fit_rows(run, names)
+    f = f[f["Kn"] > 0]
+    if not len(f):
+        return Outcome("n/a", UNTESTABLE, "no fitted point with Kn > 0")
+    try:
+        d = closed_form_differences(f)
+    except (ImportError, AttributeError, TypeError) as exc:
+        return Outcome("n/a", UNTESTABLE, f"gma.model does not offer the compliance forms "
+                       f"({exc})")
+    if d["n"] == 0:
+        return Outcome("n/a", UNTESTABLE, "the compliance could not be evaluated at any fitted "
+                       "point")
+    value = (f"printed vs integral: max {_fmt(d['printed'])} ({d['entry']}, eps33 = "
+             f"{d['eps33']:.3f}); gma.model closed form vs integral: max {_fmt(d['closed'])}")
+    extra = f" (Ks = 0 at {d['substituted']} point(s): evaluated at Ks = 1e-6 Kn)" \
+        if d["substituted"] else ""
+    if d["printed"] <= CLOSED_FORM_TOL:
+        return Outcome(value, HOLDS, f"within {CLOSED_FORM_TOL:g} at {d['n']} fitted points"
+                       + extra)
+    known = (" (gma.model: the printed S44 lacks a factor a20 in its 45 (5 - 20 a'20 - a'20^2)"
+             " / Ks term)") if d["entry"] in ("S44", "S55") else ""
+    return Outcome(value, FAILS, f"the printed Eq. (Eq-Sij-Trans) differs from the integral form "
+                   f"by up to {d['printed']:.3g} in {d['entry']}{known}; the gma.model closed "
+                   f"form agrees with the integral to {d['closed']:.1g}" + extra)
+
+
+# --- the fit --------------------------------------------------------------------------------------
+def check_fit(run: EngineRun) -> Outcome:
+    normal = ("C11", "C22", "C33", "C12", "C13", "C23")
+    shear = ("C44", "C55", "C66")
+    cols = [f"err_{c}" for c in normal]
+    miss = _need_fit(run, cols)
+    if miss:
+        return miss
+    f = _fit_rows(run, cols)
+    if not len(f):
+        return Outcome("n/a", UNTESTABLE, "no fitted point")
+    err = f[cols].abs()
+    worst = float(err.to_numpy().max())
+    col = err.max().idxmax()[4:]
+    sh = [f"err_{c}" for c in shear if f"err_{c}" in f]
+    sh_worst = float(f[sh].abs().to_numpy().max()) if sh else math.nan
+    value = f"normal and coupling: max {_fmt(100 * worst, 2)} % ({col}); shear: max " \
+            f"{_fmt(100 * sh_worst, 2)} %"
+    if worst <= FIT_TOL:
+        return Outcome(value, HOLDS, f"within {FIT_TOL:.0%} at all {len(f)} points (the paper "
+                       f"itself notes a discrepancy in shear)")
+    return Outcome(value, FAILS, f"{col} misses by {worst:.1%} > {FIT_TOL:.0%}")
+
+
+CLAIMS: tuple[Claim, ...] = (
+    Claim("stress_work_conjugate",
+          "sigma_33 from the particle-wall forces equals the derivative of the strain energy "
+          "density (Fig. 3: 'perfect agreement')",
+          f"probe '33' energies: (E+ - E-) / (V_t 2h) against the wall stress within "
+          f"{STRESS_REL_TOL:.0%} at every probe point (points below {STRESS_FLOOR:g} of the "
+          f"largest stress skipped); without probes, dE/deps33 / V0 along the path within "
+          f"{PATH_REL_TOL:.0%}", check_stress),
+    Claim("coupling_equal",
+          "the coupling components C1122, C1133 and C2233 are almost equal",
+          f"(max - min) / mean of C12, C13, C23 within {COUPLING_SPREAD_TOL:.0%} at every probe "
+          f"point", check_coupling),
+    Claim("shear_small",
+          "the shear stiffness remains very close to zero throughout compaction",
+          f"max(C44, C55, C66) / max(C11, C22, C33) below {SHEAR_RATIO_TOL:g} at every probe point",
+          check_shear),
+    Claim("fit_accurate",
+          "GMA with the five fitted parameters accurately predicts the stiffness components "
+          "(with some discrepancy in shear)",
+          f"|fit - probe| / |probe| of C11, C22, C33, C12, C13, C23 within {FIT_TOL:.0%} at every "
+          f"point (shear reported, not judged)", check_fit),
+    Claim("k_monotonic",
+          "l^2 rho_c k_n and l^2 rho_c k_s rise smoothly and monotonically",
+          f"no fall of Kn or Ks between successive probe points beyond {MONOTONIC_SD:g} combined "
+          f"sd (or {MONOTONIC_REL:.0%} without sd)", check_k_monotonic),
+    Claim("fabric_asymptote",
+          "a20 and a40 are monotonic and tend to -0.50 and 2.00",
+          f"at the densest point (eps33 = 0.41) |a20 + 0.50| <= {A20_TOL} and |a40 - 2.00| <= "
+          f"{A40_TOL}, and both monotonic (as above)", check_fabric_asymptote),
+    Claim("a20p_monotonic",
+          "a'20 increases monotonically",
+          f"no fall of a'20 beyond {MONOTONIC_SD:g} combined sd (or {MONOTONIC_REL:.0%})",
+          check_a20p_monotonic),
+    Claim("xi_min_45",
+          "xi has its minimum at 45 degrees from the compaction axis",
+          f"angle of the minimum of xi over 0..90 degrees at the densest point within "
+          f"{XI_MIN_TOL_DEG:g} degrees of 45 (first and middle stages reported)", check_xi_min_45),
+    Claim("xi_positive",
+          "xi and xi' are positive in all directions",
+          f"exact minimum over the sphere of 4 pi xi and 4 pi xi' >= -{POSITIVITY_TOL:g} at every "
+          f"fitted point", check_positive),
+    Claim("density_0",
+          "relative density 0.58 at eps33 = 0",
+          f"rel_density of the step at eps33 = 0 within {DENSITY_TOL}", _check_density("density_0")),
+    Claim("density_26",
+          "relative density 0.89 at eps33 = 26 %",
+          f"rel_density of the step at eps33 = 0.26 within {DENSITY_TOL} (README: mass "
+          f"conservation gives 0.784)", _check_density("density_26")),
+    Claim("density_41",
+          "relative density 0.99 at eps33 = 41 %",
+          f"rel_density of the step at eps33 = 0.41 within {DENSITY_TOL}",
+          _check_density("density_41")),
+    Claim("closed_form",
+          "the printed closed-form compliance (Eq. Eq-Sij-Trans) is the integral form for TI",
+          f"max relative difference per Voigt entry between gma.model.compliance_paper_printed "
+          f"and compliance(p, 'quadrature') at the fitted parameters within {CLOSED_FORM_TOL:g}",
+          check_closed_form),
+)
+CLAIM_KEYS = tuple(c.key for c in CLAIMS)
+
+
+def evaluate(runs: dict) -> list:
+    """Every claim on every engine: [{'claim': Claim, 'outcomes': {engine: Outcome}}]."""
+    out = []
+    for claim in CLAIMS:
+        outcomes = {}
+        for eng, run in runs.items():
+            try:
+                outcomes[eng] = claim.check(run)
+            except Exception as exc:  # a claim that cannot be evaluated must not stop the report
+                outcomes[eng] = Outcome("n/a", UNTESTABLE,
+                                        f"evaluation failed: {type(exc).__name__}: {exc}")
+        out.append({"claim": claim, "outcomes": outcomes})
+    return out

@@ -1,0 +1,645 @@
+"""Assemble reports/<scene>/report.md and a self-contained report.html (figures embedded).
+
+The report is a list of blocks (heading, paragraph, list, table, figure),
+rendered twice: as Markdown (figures linked as the PNG files next to it) and
+as HTML (the same PNGs embedded as base64, so the one file can be mailed).
+Whatever is missing (an engine's record, a fit table, the study) is said in
+the report, never raised.
+"""
+from __future__ import annotations
+
+import base64
+import html
+import math
+import os
+import platform
+import re
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from analysis import claims as claims_mod
+from analysis import figures as figs
+from analysis.data import (C_COMPONENTS, ENGINES, PARAMS, SceneRuns, ensemble_band, load_scene,
+                           path_energy_stress, probe_energy_stress, three_stages)
+
+FIGURE_FILES = {
+    "packing": "fig2_packing.png",
+    "stress": "fig3_stress.png",
+    "stiffness": "fig4_stiffness.png",
+    "params": "fig5_params.png",
+    "distributions": "fig6_distributions.png",
+    "engines": "engines.png",
+    "micro": "micro.png",
+    "affine": "affine.png",
+    "pareto": "study_pareto.png",
+}
+
+
+# --------------------------------------------------------------------------
+# Blocks and their two renderings
+# --------------------------------------------------------------------------
+@dataclass
+class Doc:
+    blocks: list = field(default_factory=list)
+
+    def h(self, level: int, text: str):
+        self.blocks.append(("h", level, text))
+
+    def p(self, text: str):
+        self.blocks.append(("p", text))
+
+    def ul(self, items):
+        items = list(items)
+        if items:
+            self.blocks.append(("ul", items))
+
+    def table(self, header, rows):
+        self.blocks.append(("table", list(header), [list(r) for r in rows]))
+
+    def fig(self, path: Path, caption: str):
+        self.blocks.append(("fig", Path(path), caption))
+
+
+def _md_cell(x) -> str:
+    return str(x).replace("|", "\\|").replace("\n", " ")
+
+
+def to_markdown(doc: Doc) -> str:
+    out = []
+    for b in doc.blocks:
+        if b[0] == "h":
+            out.append("#" * b[1] + " " + b[2])
+        elif b[0] == "p":
+            out.append(b[1])
+        elif b[0] == "ul":
+            out.append("\n".join("- " + str(i) for i in b[1]))
+        elif b[0] == "table":
+            head, rows = b[1], b[2]
+            lines = ["| " + " | ".join(_md_cell(c) for c in head) + " |",
+                     "| " + " | ".join("---" for _ in head) + " |"]
+            lines += ["| " + " | ".join(_md_cell(c) for c in r) + " |" for r in rows]
+            out.append("\n".join(lines))
+        elif b[0] == "fig":
+            out.append(f"![{b[2].split('.')[0]}]({b[1].name})\n\n*{b[2]}*")
+    return "\n\n".join(out) + "\n"
+
+
+def _inline_html(text: str) -> str:
+    t = html.escape(str(text), quote=False)
+    t = re.sub(r"`([^`]+)`", r"<code>\1</code>", t)
+    t = re.sub(r"\*\*([^*]+)\*\*", r"<strong>\1</strong>", t)
+    t = re.sub(r"(?<![\w*])\*([^*\n]+)\*(?![\w*])", r"<em>\1</em>", t)
+    return t
+
+
+_CSS = """
+body { font-family: -apple-system, 'Segoe UI', Helvetica, Arial, sans-serif; max-width: 1200px;
+       margin: 2em auto; padding: 0 1em; color: #222; line-height: 1.45; }
+table { border-collapse: collapse; margin: 1em 0; font-size: 0.88em; }
+th, td { border: 1px solid #ccc; padding: 4px 8px; vertical-align: top; text-align: left; }
+th { background: #f0f0f0; }
+tr:nth-child(even) td { background: #fafafa; }
+code { background: #f4f4f4; padding: 0 3px; border-radius: 3px; }
+figure { margin: 1.5em 0; } figure img { max-width: 100%; border: 1px solid #eee; }
+figcaption { font-size: 0.9em; color: #444; }
+.holds { color: #1a7f37; font-weight: 600; } .fails { color: #b42318; font-weight: 600; }
+.untestable { color: #7a6000; font-weight: 600; }
+"""
+
+
+def _verdict_html(cell: str) -> str:
+    t = _inline_html(cell)
+    for word, cls in ((claims_mod.FAILS, "fails"), (claims_mod.UNTESTABLE, "untestable"),
+                      (claims_mod.HOLDS, "holds")):
+        t = t.replace(f"<strong>{word}</strong>", f'<span class="{cls}">{word}</span>')
+    return t
+
+
+def to_html(doc: Doc, title: str) -> str:
+    out = [f"<!DOCTYPE html>\n<html lang='en'><head><meta charset='utf-8'>"
+           f"<title>{html.escape(title)}</title><style>{_CSS}</style></head><body>"]
+    for b in doc.blocks:
+        if b[0] == "h":
+            out.append(f"<h{b[1]}>{_inline_html(b[2])}</h{b[1]}>")
+        elif b[0] == "p":
+            out.append(f"<p>{_inline_html(b[1])}</p>")
+        elif b[0] == "ul":
+            out.append("<ul>" + "".join(f"<li>{_inline_html(i)}</li>" for i in b[1]) + "</ul>")
+        elif b[0] == "table":
+            rows = ["<tr>" + "".join(f"<th>{_inline_html(c)}</th>" for c in b[1]) + "</tr>"]
+            rows += ["<tr>" + "".join(f"<td>{_verdict_html(c)}</td>" for c in r) + "</tr>"
+                     for r in b[2]]
+            out.append("<table>" + "".join(rows) + "</table>")
+        elif b[0] == "fig":
+            data = base64.b64encode(b[1].read_bytes()).decode("ascii")
+            out.append(f"<figure><img alt='{html.escape(b[1].name)}' "
+                       f"src='data:image/png;base64,{data}'>"
+                       f"<figcaption>{_inline_html(b[2])}</figcaption></figure>")
+    out.append("</body></html>")
+    return "\n".join(out) + "\n"
+
+
+# --------------------------------------------------------------------------
+# Pieces of the report
+# --------------------------------------------------------------------------
+def _g(x, digits=4) -> str:
+    try:
+        x = float(x)
+    except (TypeError, ValueError):
+        return str(x)
+    return "n/a" if not math.isfinite(x) else f"{x:.{digits}g}"
+
+
+def _seconds(x) -> str:
+    try:
+        x = float(x)
+    except (TypeError, ValueError):
+        return str(x)
+    if not math.isfinite(x):
+        return "n/a"
+    if x >= 3600:
+        return f"{x / 3600:.2f} h"
+    if x >= 60:
+        return f"{x / 60:.1f} min"
+    return f"{x:.3g} s"
+
+
+def machine_info() -> dict:
+    """nproc, memory, platform and library versions of the machine making the report."""
+    mem = "unknown"
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemTotal:"):
+                mem = f"{int(line.split()[1]) / 1024 ** 2:.1f} GiB"
+                break
+    except OSError:
+        pass
+    import matplotlib
+    return {"nproc": str(os.cpu_count()), "memory": mem, "platform": platform.platform(),
+            "python": sys.version.split()[0], "numpy": np.__version__,
+            "pandas": pd.__version__, "matplotlib": matplotlib.__version__}
+
+
+def _flatten(d: dict, prefix="") -> dict:
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flatten(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def _scene_section(doc: Doc, sr: SceneRuns):
+    doc.h(2, "What was run")
+    runs = sr.engines
+    metas = {e: r.meta for e, r in runs.items() if r.record is not None}
+    scene = next((m.get("scene") for m in metas.values() if m.get("scene")), {})
+    desc = scene.get("scene", {}).get("description", "") if scene else ""
+    if desc:
+        doc.p(f"Scene `{sr.scene}`: {desc}")
+    hashes = {e: m.get("scene_hash", "") for e, m in metas.items()}
+    if len(set(hashes.values())) > 1:
+        doc.p("**Warning: the engines' records were made with different scenes** ("
+              + ", ".join(f"{e}: `{h}`" for e, h in hashes.items())
+              + "); the comparisons below compare different runs.")
+    rows = []
+    for e in ENGINES:
+        r = runs[e]
+        m = r.meta
+        st = r.steps
+        rows.append([
+            r.label,
+            "yes" if r.has_record else "**missing**",
+            m.get("engine_version", "") or "n/a",
+            f"`{m.get('scene_hash', '')}`" if m else "n/a",
+            (f"{len(st)} (eps33 {st['eps33'].min():.3f} .. {st['eps33'].max():.3f})"
+             if r.has_record else "0"),
+            str(len(set(r.probes["step"]))) if r.has_record and len(r.probes) else "0",
+            "yes" if (r.run_dir / "complete").exists() else "no",
+            f"{len(r.fit)} rows" if r.has_fit else "**missing**",
+            "yes" if r.tangent is not None else "no",
+            ", ".join(m.get("effects", [])) or "n/a",
+            ", ".join(m.get("engines_used", [])) or "n/a",
+        ])
+    doc.table(["engine", "record", "version", "scene hash", "steps", "probe points",
+               "complete", "fit.csv", "tangent.csv", "effects", "engines used"], rows)
+    problems = [f"**{r.label}**: {p}" for r in runs.values() for p in r.problems]
+    if problems:
+        doc.p("Missing or unreadable (the sections that need them say so):")
+        doc.ul(problems)
+    if scene:
+        flat = _flatten({k: v for k, v in scene.items() if k != "scene"})
+        keys = ["particles.count", "particles.radius", "particles.rel_density",
+                "particles.aspect", "particles.seed", "material.young", "material.poisson",
+                "loading.final_eps33", "loading.increment", "loading.probe_eps33", "probes.set",
+                "probes.magnitude", "probes.scheme", "probes.shear_mode", "yade.tolerance",
+                "yade.damping", "pma.tolerance", "pma.probes"]
+        doc.p("The scene (normalised, from the record's meta.json; the hash identifies it):")
+        doc.table(["key", "value"], [[f"`{k}`", _fmt_value(flat[k])] for k in keys if k in flat])
+    if len(sr.members) > 1:
+        doc.p(f"Ensemble: {len(sr.members)} runs of this scene (different seeds) were found; "
+              f"the claims use the first, the figures of stress, stiffness and parameters show "
+              f"the spread (min..max) over all of them as bands:")
+        doc.ul(f"`{n}`" for n in sr.member_names)
+
+
+def _fmt_value(v) -> str:
+    if isinstance(v, list):
+        return ", ".join(_g(x) for x in v)
+    if isinstance(v, float):
+        return _g(v)
+    return str(v)
+
+
+def _machine_section(doc: Doc, sr: SceneRuns, report_seconds: float):
+    doc.h(2, "Machine and timings")
+    info = machine_info()
+    doc.p("This report was made on: " + ", ".join(f"{k} {v}" for k, v in info.items()) + ".")
+    for r in sr.engines.values():
+        mach = r.meta.get("machine")
+        if mach:
+            text = ", ".join(f"{k} {v}" for k, v in mach.items()) if isinstance(mach, dict) \
+                else str(mach)
+            doc.p(f"{r.label} ran on: {text}.")
+    stages = []
+    for r in sr.engines.values():
+        for k in _flatten(r.meta.get("timings", {}) or {}):
+            if k not in stages:
+                stages.append(k)
+    engines = [e for e in ENGINES if sr.engines[e].record is not None]
+    rows = []
+    for k in stages:
+        rows.append([k] + [_seconds(_flatten(sr.engines[e].meta.get("timings", {}) or {})
+                                    .get(k, math.nan)) for e in engines])
+    if engines:
+        rows.append(["sum of steps.csv `seconds`"] + [
+            _seconds(sr.engines[e].steps["seconds"].sum()) if sr.engines[e].has_record
+            else "n/a" for e in engines])
+        rows.append(["sum of probes.csv `seconds`"] + [
+            _seconds(sr.engines[e].probes["seconds"].sum())
+            if sr.engines[e].has_record and len(sr.engines[e].probes) else "n/a"
+            for e in engines])
+        doc.p("Time per stage (meta.json `timings`, and the sums of the per-step seconds):")
+        doc.table(["stage"] + [sr.engines[e].label for e in engines], rows)
+    else:
+        doc.p("No run record, so no timings.")
+    doc.p(f"This report took {_seconds(report_seconds)} to build.")
+
+
+def _claims_section(doc: Doc, sr: SceneRuns):
+    doc.h(2, "The paper's claims")
+    doc.p("Each claim of the paper tested on each engine's run (the primary run when there is "
+          "an ensemble). Verdicts: **holds**, **does not hold**, **not testable here** (with "
+          "why). The test column states the threshold; the thresholds are the named constants "
+          "of `analysis/claims.py`.")
+    result = claims_mod.evaluate(sr.engines)
+    rows = []
+    for i, item in enumerate(result, start=1):
+        c = item["claim"]
+        cells = [str(i), c.paper, c.test]
+        whys = []
+        for e in ENGINES:
+            o = item["outcomes"][e]
+            cells.append(f"**{o.verdict}**: {o.value}")
+            whys.append(f"{sr.engines[e].label}: {o.why}")
+        cells.append("; ".join(whys))
+        cells.append(f"`{c.key}`")
+        rows.append(cells)
+    doc.table(["#", "claim (paper)", "test and threshold"]
+              + [sr.engines[e].label for e in ENGINES] + ["why", "id"], rows)
+    return result
+
+
+def _stress_frames(members):
+    paths, probes = {}, {}
+    for e in ENGINES:
+        r = members[0][e]
+        if r.has_record:
+            paths[e] = path_energy_stress(r.steps)
+            probes[e] = probe_energy_stress(r.steps, r.probes)
+    return paths, probes
+
+
+def _bands(sr: SceneRuns):
+    """Ensemble bands (None when there is one member): stress, stiffness and parameters."""
+    if len(sr.members) < 2:
+        return None, None, None
+    stress, stiff, params = {}, {}, {}
+    for e in ENGINES:
+        steps = [m[e].steps for m in sr.members if m[e].has_record]
+        stress[e] = ensemble_band(steps, "eps33", "sigma33")
+        fits = [m[e].fit for m in sr.members if m[e].has_fit]
+        stiff[e] = {c: ensemble_band(fits, "eps33", c) for c in C_COMPONENTS}
+        params[e] = {p: ensemble_band(fits, "eps33", p) for p in PARAMS}
+    return stress, stiff, params
+
+
+def _packing_stages(sr: SceneRuns):
+    """(engine, [(title, contacts)]) at the contact steps nearest eps33 = 0, 0.26 and the end."""
+    for e in ("pma", "yade"):
+        r = sr.engines[e]
+        if not r.has_record:
+            continue
+        steps = r.record.contact_steps()
+        if not steps:
+            continue
+        eps = r.steps.set_index("step")["eps33"]
+        rho = r.steps.set_index("step")["rel_density"]
+        known = [s for s in steps if s in eps.index]
+        if not known:
+            continue
+        picks = []
+        for target in (0.0, 0.26, float(eps.loc[known].max())):
+            s = min(known, key=lambda s: abs(float(eps.loc[s]) - target))
+            if s not in picks:
+                picks.append(s)
+        out = []
+        for s in picks:
+            try:
+                c = r.record.contacts(s)
+            except Exception as exc:  # RecordError: an unreadable contacts file
+                r.notes.append(str(exc))
+                continue
+            out.append((f"{r.label}: eps33 = {float(eps.loc[s]):.3f}, "
+                        f"rel. density {float(rho.loc[s]):.3f}", c))
+        if out:
+            return e, out
+    return None, []
+
+
+def _distribution_stages(sr: SceneRuns) -> dict:
+    out = {}
+    for e in ENGINES:
+        r = sr.engines[e]
+        if not r.has_fit or not all(p in r.fit for p in ("a20", "a40", "a20p")):
+            continue
+        f = r.fit.sort_values("eps33").reset_index(drop=True)
+        f = f[np.isfinite(f[["a20", "a40", "a20p"]].to_numpy(float)).all(axis=1)]
+        rows = []
+        for i in three_stages(f):
+            rho = f.at[i, "rel_density"] if "rel_density" in f else math.nan
+            rows.append((f"eps33 = {f.at[i, 'eps33']:.3f}, rho = {_g(rho, 3)}",
+                         float(f.at[i, "a20"]), float(f.at[i, "a40"]), float(f.at[i, "a20p"])))
+        if rows:
+            out[e] = rows
+    return out
+
+
+def _engine_table(doc: Doc, sr: SceneRuns):
+    y, p = sr.engines["yade"], sr.engines["pma"]
+    if not (y.has_record and p.has_record):
+        missing = [r.label for r in (y, p) if not r.has_record]
+        doc.p("The engine comparison needs both records; missing: " + ", ".join(missing) + ".")
+        return
+    m = pd.merge(y.steps, p.steps, on="step", suffixes=("_y", "_p"))
+    if not len(m):
+        doc.p("The two records share no step.")
+        return
+    rows = []
+    for col, name in (("sigma33", "sigma_33 (walls)"), ("sigma11", "sigma_11 (walls)"),
+                      ("energy", "elastic energy"), ("coordination", "coordination"),
+                      ("n_contacts", "contacts"), ("n_rattlers", "rattlers")):
+        if col + "_y" not in m:
+            continue
+        a, b = m[col + "_y"].to_numpy(float), m[col + "_p"].to_numpy(float)
+        big = np.nanmax(np.abs(b)) if len(b) else 0.0
+        ok = np.abs(b) > 1e-3 * big if big > 0 else np.zeros_like(b, bool)
+        rel = np.abs(a - b)[ok] / np.abs(b)[ok]
+        rows.append([name, f"{len(m)} steps", _g(100 * rel.max(), 3) + " %" if ok.any() else "n/a",
+                     _g(100 * np.median(rel), 3) + " %" if ok.any() else "n/a",
+                     _g(a[-1]), _g(b[-1])])
+    if y.has_fit and p.has_fit:
+        mf = pd.merge(y.fit, p.fit, on="step", suffixes=("_y", "_p"))
+        for c in C_COMPONENTS + PARAMS:
+            if c + "_y" not in mf or not len(mf):
+                continue
+            a, b = mf[c + "_y"].to_numpy(float), mf[c + "_p"].to_numpy(float)
+            ok = np.isfinite(a) & np.isfinite(b) & (np.abs(b) > 0)
+            rel = np.abs(a - b)[ok] / np.abs(b)[ok]
+            rows.append([c, f"{len(mf)} probe points",
+                         _g(100 * rel.max(), 3) + " %" if ok.any() else "n/a",
+                         _g(100 * np.median(rel), 3) + " %" if ok.any() else "n/a",
+                         _g(a[-1]), _g(b[-1])])
+    doc.p("Relative difference |YADE - pma| / |pma| at common steps (entries below 1e-3 of "
+          "the largest skipped), and the values at the last common step:")
+    doc.table(["quantity", "compared at", "max", "median", "YADE (last)", "pma (last)"], rows)
+
+
+def _affine_table(doc: Doc, sr: SceneRuns):
+    sources = figs.affine_sources(sr.engines["pma"].tangent,
+                                  {e: r.fit for e, r in sr.engines.items() if r.has_fit})
+    if not sources:
+        doc.p("No affine stiffness: neither `runs/<scene>/pma/tangent.csv` nor `micro_<C>_affine` "
+              "columns in a fit table.")
+        return
+    rows = []
+    for label, df in sources:
+        df = df.sort_values("eps33").reset_index(drop=True)
+        for i in three_stages(df):
+            cells = [label, f"{df.at[i, 'eps33']:.3f}"]
+            for c in ("C11", "C33", "C12", "C13", "C44", "C66"):
+                a, r = df.get("affine_" + c), df.get("relaxed_" + c)
+                if a is None or r is None or not a.at[i]:
+                    cells.append("n/a")
+                else:
+                    cells.append(_g(r.at[i] / a.at[i], 3))
+            rows.append(cells)
+    doc.p("Relaxed over affine stiffness per component at the first, middle and densest point "
+          "(1 = affine; the shortfall is the non-affine relaxation):")
+    doc.table(["source", "eps33", "C11", "C33", "C12", "C13", "C44", "C66"], rows)
+
+
+def _micro_table(doc: Doc, sr: SceneRuns):
+    rows = []
+    for e in ENGINES:
+        r = sr.engines[e]
+        if not r.has_fit:
+            continue
+        f = r.fit.sort_values("eps33").reset_index(drop=True)
+        for i in three_stages(f):
+            cells = [r.label, f"{f.at[i, 'eps33']:.3f}"]
+            for p in PARAMS:
+                fit_v = f.at[i, p] if p in f else math.nan
+                mic = f.at[i, "micro_" + p] if "micro_" + p in f else math.nan
+                cells.append(f"{_g(fit_v, 3)} / {_g(mic, 3)}")
+            rows.append(cells)
+    if rows:
+        doc.p("Fitted / contact-measured (`micro_`) parameters at the first, middle and densest "
+              "point (n/a: no estimate; the contacts are frictionless, so gma.micro gives no Ks):")
+        doc.table(["engine", "eps33"] + list(PARAMS), rows)
+
+
+def _study_section(doc: Doc, sr: SceneRuns, out_dir: Path):
+    doc.h(2, "What accuracy costs")
+    if sr.study is None:
+        doc.p(f"Not yet: {sr.study_problem}.")
+        return None
+    s = sr.study
+    doc.p("Each row: one setting of one knob, its cost in seconds and its error: `err_C` the "
+          "largest relative error of the stiffness against the reference run, `err_params` the "
+          "error of the fitted parameters. * marks the Pareto front of each engine (no other "
+          "setting of that engine is both faster and more accurate in `err_C`).")
+    front = set()
+    for _, g in s.groupby(s["engine"].astype(str)):
+        front |= set(figs.pareto_front(g, "seconds", "err_C").index)
+    rows = [[str(r["engine"]), str(r["knob"]), _fmt_value(r["value"]), _seconds(r["seconds"]),
+             _g(r["err_C"], 3), _g(r["err_params"], 3), "*" if i in front else ""]
+            for i, r in s.sort_values(["engine", "knob", "seconds"]).iterrows()]
+    doc.table(["engine", "knob", "value", "seconds", "err_C", "err_params", "front"], rows)
+    path = figs.fig_pareto(s, out_dir / FIGURE_FILES["pareto"])
+    doc.fig(path, "What accuracy costs: seconds against error, log-log; lines join the Pareto "
+                  "front of each engine.")
+    return path
+
+
+def _flags_section(doc: Doc, sr: SceneRuns):
+    items = []
+    for r in sr.engines.values():
+        if r.has_fit and "flags" in r.fit:
+            counts: dict = {}
+            for v in r.fit["flags"].fillna("").astype(str):
+                for flag in filter(None, (x.strip() for x in v.split(";"))):
+                    counts[flag] = counts.get(flag, 0) + 1
+            if counts:
+                items.append(f"{r.label} fit flags: " + ", ".join(
+                    f"`{k}` at {n} point(s)" for k, n in sorted(counts.items())))
+        items += [f"{r.label}: {n}" for n in r.notes]
+    if items:
+        doc.h(2, "Notes")
+        doc.ul(items)
+
+
+# --------------------------------------------------------------------------
+# The report
+# --------------------------------------------------------------------------
+def build_report(scene: str, runs=("runs",), out="reports") -> dict:
+    """Write <out>/<scene>/report.md, report.html and the PNG figures.
+
+    Returns {'md': path, 'html': path, 'figures': {name: path}, 'claims': [...],
+    'missing': [sentences]}.
+    """
+    t0 = time.perf_counter()
+    out_dir = Path(out) / scene
+    out_dir.mkdir(parents=True, exist_ok=True)
+    sr = load_scene(scene, runs, out)
+    figures: dict = {}
+    doc = Doc()
+    doc.h(1, f"GMA cross-validation report: scene `{scene}`")
+    doc.p(f"Made {time.strftime('%Y-%m-%d %H:%M:%S %z')} by `python -m analysis report {scene}` "
+          f"from {', '.join(f'`{r}`' for r in sr.member_names)}. YADE DEM and the in-house "
+          f"quasi-static engine (pma) against the Granular Micromechanics Approach "
+          f"(Poorsolhjouy and Gonzalez).")
+    missing = [f"{r.label}: {p}" for r in sr.engines.values() for p in r.problems]
+    if not sr.available("record"):
+        doc.p("**No run record of either engine was found**: run `make compact SCENE="
+              f"{scene}` first. The sections below say what each one needs.")
+    else:
+        for r in sr.engines.values():
+            if not r.has_record:
+                doc.p(f"**The {r.label} run record is missing** ({r.run_dir}); this report "
+                      f"shows the other engine only.")
+    head = Doc()
+    _scene_section(head, sr)
+    body = Doc()
+    claim_result = _claims_section(body, sr)
+
+    body.h(2, "Figures")
+    paths, probes = _stress_frames(sr.members)
+    b_stress, b_stiff, b_params = _bands(sr)
+    fits = {e: r.fit for e, r in sr.engines.items() if r.has_fit}
+
+    eng, stages = _packing_stages(sr)
+    body.h(3, "The packing (paper Fig. 2)")
+    if stages:
+        figures["packing"] = figs.fig_packing(stages, out_dir / FIGURE_FILES["packing"])
+        body.fig(figures["packing"], f"The packing ({sr.engines[eng].label}) at the recorded "
+                 f"contact steps nearest the paper's stages (eps33 = 0, 0.26 and the end): 3-D "
+                 f"view and a slice through the box centre, coloured by contacts per particle.")
+    else:
+        body.p("No contact files (`contacts/step_NNNN.npz`) in either record.")
+
+    body.h(3, "Axial stress: walls and energy (paper Fig. 3)")
+    if paths:
+        figures["stress"] = figs.fig_stress(paths, probes, out_dir / FIGURE_FILES["stress"],
+                                            b_stress)
+        body.fig(figures["stress"], "sigma_33 from the wall forces (solid), from the '33' probe "
+                 "energies (symbols: central (E+ - E-) / (V_t 2h), or one-sided (E+ - E_t) / "
+                 "(V_t h)), and from the energy along the path, dE/deps33 / V0 (dotted; "
+                 "nominal eps33, so the work conjugate is the energy over the initial volume).")
+    else:
+        body.p("No run record: no stress figure.")
+
+    body.h(3, "Stiffness and the GMA fit (paper Fig. 4)")
+    if fits:
+        figures["stiffness"] = figs.fig_stiffness(fits, out_dir / FIGURE_FILES["stiffness"],
+                                                  b_stiff)
+        body.fig(figures["stiffness"], "The nine stiffness components from the probes (lines; "
+                 "solid YADE, dashed pma) and from the fitted GMA parameters (symbols).")
+        figures["params"] = figs.fig_params(fits, out_dir / FIGURE_FILES["params"], b_params)
+        body.h(3, "The GMA parameters (paper Fig. 5)")
+        body.fig(figures["params"], "The five fitted GMA parameters against eps33 (top) and "
+                 "relative density (bottom); bands: one standard deviation of the fit "
+                 "(`sd_` columns).")
+        stages_d = _distribution_stages(sr)
+        body.h(3, "The directional distributions (paper Fig. 6)")
+        if stages_d:
+            figures["distributions"] = figs.fig_distributions(
+                stages_d, out_dir / FIGURE_FILES["distributions"])
+            body.fig(figures["distributions"], "xi' (left) and xi (right) in a meridian plane "
+                     "(angle from the compaction axis, up) at the first, middle and densest "
+                     "probe point; dotted: the isotropic 1/(4 pi).")
+        else:
+            body.p("The fit tables lack a20, a40 or a20p.")
+    else:
+        body.p("No fit table (`runs/<scene>/<engine>/fit.csv`, `make fit`): no stiffness, "
+               "parameter or distribution figures.")
+
+    body.h(3, "YADE against the in-house engine")
+    if paths:
+        steps = {e: sr.engines[e].steps for e in ENGINES if sr.engines[e].has_record}
+        figures["engines"] = figs.fig_engines(steps, {e: fits.get(e) for e in ENGINES},
+                                              out_dir / FIGURE_FILES["engines"])
+        body.fig(figures["engines"], "Both engines: wall stress, coordination, four stiffness "
+                 "components, and the relative difference of all nine at common probe points.")
+    _engine_table(body, sr)
+
+    body.h(3, "Fitted against contact-measured parameters")
+    if fits:
+        figures["micro"] = figs.fig_micro(fits, out_dir / FIGURE_FILES["micro"])
+        body.fig(figures["micro"], "Fitted parameters (lines, band: sd) against the estimates "
+                 "from the contact lists (`micro_` columns of fit.csv; bars: standard error).")
+        _micro_table(body, sr)
+    else:
+        body.p("No fit table: no comparison.")
+
+    body.h(3, "Affine against relaxed stiffness")
+    tangent = sr.engines["pma"].tangent
+    if figs.affine_sources(tangent, fits):
+        figures["affine"] = figs.fig_affine(tangent, fits, out_dir / FIGURE_FILES["affine"])
+        body.fig(figures["affine"], "Affine stiffness (dashed: pma tangent.csv `affine_`, or the "
+                 "contact sum `micro_<C>_affine`) against the relaxed one (solid: the exact "
+                 "Hessian tangent `hess_`, or the probe stiffness).")
+    _affine_table(body, sr)
+
+    pareto = _study_section(body, sr, out_dir)
+    if pareto is not None:
+        figures["pareto"] = pareto
+    _flags_section(body, sr)
+
+    seconds = time.perf_counter() - t0
+    doc.blocks += head.blocks
+    _machine_section(doc, sr, seconds)
+    doc.blocks += body.blocks
+    md_path = out_dir / "report.md"
+    html_path = out_dir / "report.html"
+    md_path.write_text(to_markdown(doc))
+    html_path.write_text(to_html(doc, f"GMA report: {scene}"))
+    return {"md": md_path, "html": html_path, "figures": figures, "claims": claim_result,
+            "missing": missing}
