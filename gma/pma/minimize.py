@@ -8,13 +8,15 @@ Knows no physics: it takes callables.
 * ``hess(x, dofs) -> scipy.sparse`` (nd, nd): the Hessian restricted to the
   boolean dof mask ``dofs`` with the other dofs held fixed.
 * ``residual(x, g) -> float``: the convergence measure; converged when <= tol.
-* ``split(x) -> (newton, jacobi)`` (optional): bool dof masks.  ``newton``
-  dofs get the Newton step on their Hessian; ``jacobi`` dofs (rattlers in the
-  caller's words: too few constraints for a nonsingular block) are taken out of
-  the Newton solve and get a block-diagonal step on their own ``block`` x
-  ``block`` blocks, eigenvalues replaced by max(|lambda|, floor) (so a zero or
-  negative curvature never gives a singular solve or an uphill step); the
-  remaining dofs (no gradient, no curvature: free particles) are held.
+* ``split(x) -> (newton, weak)`` (optional): bool dof masks.  ``newton``
+  dofs get the plain Newton step; ``weak`` dofs (rattlers in the caller's
+  words: too few constraints for a nonsingular block) are solved with them
+  but their diagonal blocks (``block`` x ``block``) get their own shift
+  max(0, -lambda_min) + ``weak_shift`` lambda_max, so a zero or negative
+  curvature never gives a singular solve or an uphill step (the gradient of a
+  sum of contact energies has no component along a zero mode of the contact
+  stiffness, so the shift costs nothing there); the remaining dofs (no
+  gradient, no curvature: free particles) are held.
 
 Newton step: (H + mu I) p = -g by sparse LU (SuperLU, symmetric ordering,
 diagonal pivots, so the signs of U's diagonal are the inertia of H: a
@@ -59,6 +61,7 @@ class MinimizeResult:
     factorizations: int = 0
     evaluations: int = 0
     backtracks: int = 0
+    extrapolations: int = 0
     max_shift: float = 0.0
     seconds: float = 0.0
     message: str = ""
@@ -69,10 +72,12 @@ class MinimizeResult:
 class Factor:
     """An LU factorisation of (H + mu I) over a dof mask, with its inertia."""
 
-    def __init__(self, H: sp.spmatrix, dofs: np.ndarray, shift: float):
+    def __init__(self, H: sp.spmatrix, dofs: np.ndarray, shift: float, extra=None):
         self.dofs = np.array(dofs, dtype=bool, copy=True)
         self.shift = shift
         A = H if shift == 0 else H + shift * sp.eye(H.shape[0], format="csc")
+        if extra is not None and np.any(extra):
+            A = A + sp.diags(extra, format="csc")
         self.lu = spl.splu(sp.csc_matrix(A), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                            options=dict(SymmetricMode=True))
         piv = self.lu.U.diagonal()
@@ -92,11 +97,13 @@ class Factor:
         return self.dofs.shape == dofs.shape and bool(np.array_equal(self.dofs, dofs))
 
 
-def factorize(H, dofs, scale: float, shift0: float = 0.0, max_tries: int = 12) -> Factor:
-    """Factor of H + mu I with the smallest mu in {shift0, 1e-8, 1e-6 ... } * scale that is PD."""
+def factorize(H, dofs, scale: float, shift0: float = 0.0, max_tries: int = 12,
+              extra=None) -> Factor:
+    """Factor of H + diag(extra) + mu scale I, the smallest mu in {shift0, 1e-8, 1e-7 ...}
+    that makes it positive definite (the last one tried if none does)."""
     mu = shift0
     for _ in range(max_tries):
-        f = Factor(H, dofs, mu * scale)
+        f = Factor(H, dofs, mu * scale, extra)
         if f.positive_definite:
             f.mu = mu
             return f
@@ -105,23 +112,23 @@ def factorize(H, dofs, scale: float, shift0: float = 0.0, max_tries: int = 12) -
     return f
 
 
-def _block_step(Hj, g, block: int, floor_rel: float = 1e-6):
-    """-B^-1 g with B the block diagonal of Hj, eigenvalues |lambda| floored."""
-    nb = Hj.shape[0] // block
-    if nb == 0:
-        return np.zeros(0)
-    Hd = sp.csr_matrix(Hj)
-    blocks = np.zeros((nb, block, block))
-    rows = np.arange(nb) * block
+def _block_shifts(H, weak_local, block: int, rel: float) -> np.ndarray:
+    """Per-dof shift (nd,) for the weak blocks of H (local dof mask weak_local)."""
+    shift = np.zeros(H.shape[0])
+    idx = np.nonzero(weak_local)[0]
+    if len(idx) == 0:
+        return shift
+    starts = idx[::block]
+    Hc = sp.csr_matrix(H)
+    blocks = np.zeros((len(starts), block, block))
     for a in range(block):
         for b in range(block):
-            blocks[:, a, b] = np.asarray(Hd[rows + a, rows + b]).ravel()
-    w, V = np.linalg.eigh(blocks)
-    scale = np.maximum(np.abs(w).max(axis=1, keepdims=True), 1e-300)
-    w = np.maximum(np.abs(w), floor_rel * scale)
-    gb = g.reshape(nb, block)
-    y = np.einsum("nab,na->nb", V, gb) / w
-    return -np.einsum("nab,nb->na", V, y).ravel()
+            blocks[:, a, b] = np.asarray(Hc[starts + a, starts + b]).ravel()
+    w = np.linalg.eigvalsh(0.5 * (blocks + blocks.transpose(0, 2, 1)))
+    lam_max = np.maximum(np.abs(w).max(axis=1), 1e-300)
+    mu = np.maximum(0.0, -w[:, 0]) + rel * lam_max
+    shift[idx] = np.repeat(mu, block)
+    return shift
 
 
 def _cap(p, max_step, block):
@@ -133,8 +140,9 @@ def _cap(p, max_step, block):
 
 
 def minimize(fun, hess, x0, residual, tol: float, max_iterations: int = 500, split=None,
-             block: int = 3, max_step=None, factor: Factor | None = None, reuse: bool = True,
+             block: int = 3, max_step=None, weak_shift: float = 1e-3, factor: Factor | None = None, reuse: bool = True,
              reuse_rate: float = 0.1, max_failures: int = 3, fallback_iterations: int = 200,
+             extrapolate: bool = True, max_extrapolation: float = 3.0,
              callback=None) -> MinimizeResult:
     """Minimise fun from x0 until residual(x, g) <= tol (see the module docstring)."""
     t0 = time.perf_counter()
@@ -151,26 +159,24 @@ def minimize(fun, hess, x0, residual, tol: float, max_iterations: int = 500, spl
     while res.residual > tol and res.iterations < max_iterations:
         res.iterations += 1
         if split is None:
-            newton, jacobi = np.ones(len(x), dtype=bool), np.zeros(len(x), dtype=bool)
+            newton, weak = np.ones(len(x), dtype=bool), np.zeros(len(x), dtype=bool)
         else:
-            newton, jacobi = split(x)
+            newton, weak = split(x)
+        solve = newton | weak
         p = np.zeros_like(x)
-        fresh = False
-        if newton.any():
-            if keep is not None and reuse and keep.matches(newton):
+        if solve.any():
+            if keep is not None and reuse and keep.matches(solve):
                 fac = keep
             else:
-                H = hess(x, newton)
+                H = hess(x, solve)
                 scale = float(np.mean(np.abs(H.diagonal()))) or 1.0
-                fac = factorize(H, newton, scale, shift0=mu)
+                extra = _block_shifts(H, weak[solve], block, weak_shift) if weak.any() else None
+                fac = factorize(H, solve, scale, shift0=mu, extra=extra)
                 res.factorizations += 1
                 res.max_shift = max(res.max_shift, fac.mu)
-                fresh = True
-            p[newton] = -fac.solve(g[newton])
+            p[solve] = -fac.solve(g[solve])
         else:
             fac = None
-        if jacobi.any():
-            p[jacobi] = _block_step(hess(x, jacobi), g[jacobi], block)
         slope = float(g @ p)
         if not np.isfinite(slope) or slope >= 0:
             # not a descent direction (indefinite reused factor, roundoff): refactor, shift up
@@ -211,15 +217,29 @@ def minimize(fun, hess, x0, residual, tol: float, max_iterations: int = 500, spl
             continue
         failures = 0
         r_old = res.residual
+        if extrapolate and alpha == 1.0:
+            # The minimum along p lies beyond the Newton point (degenerate minima:
+            # contacts that should open, E ~ overlap^2.5, Newton only reaches 1/3):
+            # one secant step on the directional derivative, kept if lower.
+            s1 = float(gn @ p)
+            if s1 < 0 and np.isfinite(s1):
+                a2 = min(slope / (slope - s1), max_extrapolation)
+                if a2 > 1.05:
+                    x2 = x + a2 * p
+                    E2, g2 = fun(x2)
+                    res.evaluations += 1
+                    if np.isfinite(E2) and E2 < En:
+                        xn, En, gn, alpha = x2, E2, g2, a2
+                        res.extrapolations += 1
         x, E, g = xn, En, gn
         res.x, res.energy, res.grad = x, E, g
         res.residual = residual(x, g)
         res.newton_iterations += 1
         res.history.append((res.iterations, E, res.residual, alpha, fac.mu if fac is not None and hasattr(fac, "mu") else 0.0))
-        if alpha == 1.0:
+        if alpha >= 1.0:
             mu = mu / 10.0 if mu > 1e-8 else 0.0
         # keep the factor while it converges fast; otherwise refactor next time
-        if fac is not None and reuse and alpha == 1.0 and res.residual < reuse_rate * r_old:
+        if fac is not None and reuse and alpha >= 1.0 and res.residual < reuse_rate * r_old:
             keep = fac
         else:
             keep = None

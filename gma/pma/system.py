@@ -112,8 +112,8 @@ class System:
         engaged[c.i] = engaged[c.j] = True
         engaged[c.wp] = True
         newton = engaged & ~rat
-        jacobi = engaged & rat
-        return np.repeat(newton, 3), np.repeat(jacobi, 3)
+        weak = engaged & rat
+        return np.repeat(newton, 3), np.repeat(weak, 3)
 
     def contact_force_list(self, c) -> np.ndarray:
         f, fw = kernel.contact_forces(c, self.law)

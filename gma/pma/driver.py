@@ -1,0 +1,463 @@
+"""Die compaction with the in-house quasi-static engine, written as a run record.
+
+``compact(scene, packing, out)`` follows ``scene.compaction_steps()``: at each
+step the die of ``gma.geometry.compaction_box`` is moved to the step's eps33,
+the particles are mapped affinely with it (``gma.geometry.deform`` and the
+translation of the box centre), and the energy is minimised
+(``gma.pma.minimize``) until the residual of ``gma.geometry.residual`` is
+below ``scene.pma.tolerance``.  Each step writes, in this order (the step
+row commits the step, ``gma.record``):
+
+1. ``contacts/step_NNNN.npz`` (step 0 and probe points): record.CONTACT_KEYS,
+   positions, radii, wall_points, wall_normals, volume, eps33, step, and at
+   probe points the exact tangent ``C_hessian``, ``C_affine``,
+   ``C_nonaffine`` (6, 6) Pa;
+2. at probe points the probe rows (``probes.csv``) and the tangent row
+   (``tangent.csv``);
+3. the checkpoint ``state/step_NNNN.npz`` (positions);
+4. the ``steps.csv`` row.
+
+Probe points (``scene.pma.probes``): 'relax' relaxes each perturbation of the
+scene's probe set (``scene.probes``: set, magnitude h, scheme, shear mode)
+from the equilibrium, like YADE; 'hessian' computes the exact tangent
+``C = (Phi_ee - Xi^T H^-1 Xi) / V`` (gma.pma.system.Tangent); 'both' does
+both.  A relaxed probe whose second-order energy change falls below the
+smooth prediction (the Hessian tangent if computed, else the other side of
+the central pair) by more than REARRANGEMENT_TOL is flagged ``rearranged``
+in the ``flag`` column (an energy drop: the probe moved the packing into
+another minimum); a relaxation that stops unconverged is flagged
+``not_converged``.
+
+Divergence (the run stops with DivergenceError naming the step and cause,
+the record of the completed steps intact): a non-finite energy or
+position, a particle centre outside the box, or an overlap above
+MAX_OVERLAP R.  Why 0.5 R: the Hertz law is a small-strain law, and at the
+end of the paper's path (relative density 0.99) the largest overlaps are
+about 0.3 R (measured on the small scene); 0.5 R means two centres 1.5 R
+apart, where a sphere's neighbours start to meet inside it -- the energy
+then describes nothing physical, and an overlap growing there means the
+minimiser is running away.
+
+Resume: re-running on an existing record continues after its last complete
+step from that step's checkpoint (RecordWriter(resume=True) drops probe rows
+of an interrupted probe point; tangent.csv rows of uncommitted steps are
+dropped likewise).  The state is the positions alone (box from eps33), and
+the computation is deterministic, so a resumed run reproduces an
+uninterrupted one.  At the end the empty file ``<out>/complete`` is written.
+"""
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from gma import geometry, record
+from gma.conventions import PROBE_SETS, STRAIN_COLUMNS, strain_tensor
+from gma.packing import load_packing
+from gma.pma import kernel, minimize
+from gma.pma.system import VOIGT_WEIGHTS, System
+
+ENGINE = "pma"
+ENGINE_VERSION = "gma.pma 1"
+EFFECTS = ("hertz_normal_contacts", "rigid_frictionless_walls")
+ENGINES_USED = kernel.ENGINE_NAMES + minimize.ENGINE_NAMES + ("hessian_tangent",)
+# Largest overlap (fraction of R) before the run is declared diverged (module docstring).
+MAX_OVERLAP = 0.5
+# A probe's second-order energy change below the smooth prediction by more than
+# this fraction of it is a rearrangement (an energy drop).  Smooth changes differ
+# from the prediction by O(h / strain of the contacts) ~ 1 % at h = 1e-4.
+REARRANGEMENT_TOL = 0.1
+# Energy noise of a converged relaxation relative to E0 (round-off and the
+# residual tolerance): the absolute floor of the rearrangement test.
+ENERGY_NOISE = 1e-10
+
+TANGENT_ENTRIES = tuple((i, i) for i in range(6)) + tuple(
+    (i, j) for i in range(6) for j in range(i + 1, 6))
+TANGENT_NAMES = tuple(f"C{i + 1}{j + 1}" for i, j in TANGENT_ENTRIES)
+TANGENT_PREFIXES = ("hess_", "affine_", "nonaffine_")
+TANGENT_COLUMNS = (("step", "eps33", "volume", "n_network", "n_rattlers", "seconds", "flag")
+                   + tuple(p + n for p in TANGENT_PREFIXES for n in TANGENT_NAMES))
+
+
+class DivergenceError(RuntimeError):
+    """The relaxation ran away; the message names the step and the cause."""
+
+
+# --------------------------------------------------------------------------
+# small files
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+class TangentTable:
+    """tangent.csv: one row per probe point with the 21 C_ij of the Hessian
+    tangent and of its affine and non-affine parts (Pa, Voigt, C44 = C2323)."""
+
+    def __init__(self, path: Path, completed: set[int]):
+        self.path = Path(path)
+        self.rows: list[dict] = []
+        if self.path.exists():
+            with open(self.path, newline="") as fh:
+                for r in csv.DictReader(fh):
+                    try:
+                        if int(r["step"]) in completed:
+                            self.rows.append(r)
+                    except (KeyError, ValueError):
+                        continue
+            self._write()
+
+    def _write(self):
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, fieldnames=TANGENT_COLUMNS, lineterminator="\n", extrasaction="ignore")
+        w.writeheader()
+        for r in self.rows:
+            w.writerow(r)
+        _atomic_write(self.path, buf.getvalue().encode())
+
+    def append(self, step: int, eps33: float, tangent) -> None:
+        row = {"step": step, "eps33": repr(float(eps33)), "volume": repr(float(tangent.volume)),
+               "n_network": tangent.n_network, "n_rattlers": tangent.n_rattlers,
+               "seconds": repr(float(tangent.seconds)), "flag": ";".join(tangent.flags)}
+        for prefix, C in zip(TANGENT_PREFIXES, (tangent.hessian, tangent.affine, tangent.nonaffine)):
+            for name, (i, j) in zip(TANGENT_NAMES, TANGENT_ENTRIES):
+                row[prefix + name] = repr(float(C[i, j]))
+        self.rows = [r for r in self.rows if int(r["step"]) != step] + [row]
+        self._write()
+
+
+def read_tangent(path) -> list[dict]:
+    """tangent.csv rows with numbers converted (flag kept as text)."""
+    out = []
+    with open(path, newline="") as fh:
+        for r in csv.DictReader(fh):
+            out.append({k: (v if k == "flag" else float(v)) for k, v in r.items()})
+    return out
+
+
+def save_checkpoint(path: Path, positions, step: int, eps33: float) -> None:
+    buf = io.BytesIO()
+    np.savez(buf, positions=np.asarray(positions, dtype=float), step=step, eps33=eps33)
+    _atomic_write(path, buf.getvalue())
+
+
+def load_checkpoint(path: Path) -> np.ndarray:
+    with np.load(path, allow_pickle=False) as z:
+        return np.array(z["positions"], dtype=float)
+
+
+# --------------------------------------------------------------------------
+# checks
+
+def check_state(system: System, x, where: str) -> None:
+    """Raise DivergenceError if x (N, 3) is not a sane state of the system."""
+    x = np.asarray(x).reshape(-1, 3)
+    if not np.all(np.isfinite(x)):
+        bad = int(np.nonzero(~np.all(np.isfinite(x), axis=1))[0][0])
+        raise DivergenceError(f"{where}: position of particle {bad} is not finite (NaN/inf)")
+    dist = kernel.wall_distances(x, system.wall_points, system.wall_normals)
+    if np.any(dist < 0):
+        p, w = np.unravel_index(int(np.argmin(dist)), dist.shape)
+        raise DivergenceError(f"{where}: particle {p} left the box through wall {w} "
+                              f"(centre {-dist[p, w] / system.radius:.3f} R beyond the plane)")
+    c = system.contacts(x)
+    E = sum(kernel.energies(c, system.law))
+    if not np.isfinite(E):
+        raise DivergenceError(f"{where}: the energy is not finite")
+    gmax = float(np.max(c.g, initial=0.0))
+    hmax = float(np.max(c.h, initial=0.0))
+    if max(gmax, hmax) > MAX_OVERLAP * system.radius:
+        if gmax >= hmax:
+            k = int(np.argmax(c.g))
+            what = f"particles {c.i[k]} and {c.j[k]}"
+        else:
+            k = int(np.argmax(c.h))
+            what = f"particle {c.wp[k]} and wall {c.ww[k]}"
+        raise DivergenceError(f"{where}: overlap {max(gmax, hmax) / system.radius:.3f} R between "
+                              f"{what} exceeds the limit {MAX_OVERLAP} R of the Hertz law here")
+
+
+# --------------------------------------------------------------------------
+# probes
+
+def probe_signs(scheme: str) -> tuple[int, ...]:
+    return (1, -1) if scheme == "central" else (1,)
+
+
+def relax_probes(system: System, A, c, x_eq, step: int, scene, factor=None, progress=None):
+    """Relax every perturbation of the scene's probe set from the equilibrium x_eq.
+
+    Returns probes.csv rows (record.PROBE_COLUMNS + energy_pp, energy_pw,
+    volume, magnitude); the system's walls are restored afterwards.
+    """
+    pr = scene.probes
+    h = pr.magnitude
+    rows = []
+    base_walls = (system.wall_points, system.wall_normals, system.centre)
+    total = len(PROBE_SETS[pr.set]) * len(probe_signs(pr.scheme))
+    done = 0
+    try:
+        for name, unit in PROBE_SETS[pr.set]:
+            for sign in probe_signs(pr.scheme):
+                t0 = time.perf_counter()
+                de = [h * sign * float(u) for u in unit]
+                A2, c2, x2 = geometry.deform(A, c, x_eq, strain_tensor(de), pr.shear_mode)
+                pts, nrm = geometry.walls(A2, c2)
+                system.set_walls(pts, nrm, c2)
+                r = system.relax(x2, scene.pma.tolerance, scene.pma.max_iterations, factor=factor)
+                xr = r.x.reshape(-1, 3)
+                check_state(system, xr, f"step {step}, probe {name} {sign:+d}")
+                cc = system.contacts(xr)
+                epp, epw = kernel.energies(cc, system.law)
+                row = {"step": step, "probe": name, "sign": sign,
+                       **dict(zip(STRAIN_COLUMNS, de)),
+                       "energy": epp + epw, "residual": r.residual, "iterations": r.iterations,
+                       "seconds": time.perf_counter() - t0,
+                       "flag": "" if r.converged else "not_converged",
+                       "energy_pp": epp, "energy_pw": epw, "volume": geometry.volume(A2),
+                       "magnitude": h}
+                rows.append(row)
+                done += 1
+                if progress:
+                    progress(f"    probe {name:>5} {sign:+d} ({done}/{total}): {r.iterations} it, "
+                             f"residual {r.residual:.1e}, {row['seconds']:.2f} s"
+                             f"{'' if r.converged else ' NOT CONVERGED'}")
+    finally:
+        system.set_walls(*base_walls)
+    return rows
+
+
+def flag_rearrangements(rows, E0: float, phi_e, K=None, tol: float = REARRANGEMENT_TOL,
+                        noise: float = ENERGY_NOISE) -> list[dict]:
+    """Add 'rearranged' to the flag of rows whose energy dropped below the smooth branch.
+
+    q = E - E0 - sign h phi_e . u is the second-order part of the energy change
+    (phi_e = dE/de at the equilibrium, J).  With K (6, 6) J (= d2E/de2, the
+    Hessian tangent) the smooth prediction is 1/2 de K de; without it the
+    larger q of the +/- pair (a one-sided row without a partner: q < 0).
+    """
+    floor = noise * abs(E0) + 1e-300
+    phi_e = np.asarray(phi_e, dtype=float)
+
+    def q_of(r):
+        de = np.array([float(r[k]) for k in STRAIN_COLUMNS])
+        de_k = de  # tensor components, the e_k of the kernel
+        return float(r["energy"]) - E0 - float(phi_e @ de_k), de_k
+
+    qs = [q_of(r) for r in rows]
+    by_name: dict[str, list[int]] = {}
+    for k, r in enumerate(rows):
+        by_name.setdefault(r["probe"], []).append(k)
+    for k, r in enumerate(rows):
+        q, de = qs[k]
+        if K is not None:
+            ref = 0.5 * float(de @ K @ de)
+        else:
+            mates = [qs[m][0] for m in by_name[r["probe"]] if m != k]
+            ref = max(mates) if mates else 0.0
+            ref = max(ref, q)
+        if q < ref - tol * abs(ref) - floor:
+            flags = [f for f in str(r.get("flag", "")).split(";") if f]
+            if "rearranged" not in flags:
+                flags.append("rearranged")
+            r["flag"] = ";".join(flags)
+        r["q"] = q
+    return rows
+
+
+def tangent_K(tangent) -> np.ndarray:
+    """d2E/de2 (6, 6) J of a Tangent (e_k tensor components)."""
+    return tangent.hessian * np.outer(VOIGT_WEIGHTS, VOIGT_WEIGHTS) * tangent.volume
+
+
+# --------------------------------------------------------------------------
+# the run
+
+def _die(box0, eps33):
+    A, c = geometry.compaction_box(box0, eps33)
+    pts, nrm = geometry.walls(A, c)
+    return A, c, pts, nrm
+
+
+def _premap(A_prev, c_prev, x, A, c):
+    """Map x affinely from die (A_prev, c_prev) to die (A, c): geometry.deform by the
+    axial strain increment about the old centre, then the centre's translation."""
+    de33 = 1.0 - A[2, 2] / A_prev[2, 2]
+    _, _, x2 = geometry.deform(A_prev, c_prev, x, np.diag([0.0, 0.0, de33]), "tilt")
+    return x2 + (c - c_prev)
+
+
+def _fmt_time(s: float) -> str:
+    s = max(0.0, float(s))
+    if s < 120:
+        return f"{s:.0f} s"
+    if s < 7200:
+        return f"{s / 60:.1f} min"
+    return f"{s / 3600:.1f} h"
+
+
+def compact(scene, packing_path, out_dir, resume: bool = True, verbose: bool = False,
+            log=None, stop_after: int | None = None) -> Path:
+    """Run (or resume) the compaction of ``scene`` (Scene or path); returns out_dir.
+
+    ``stop_after``: stop after committing that step (tests); ``log``: a
+    function taking a line (default: print to stdout, flushed).
+    """
+    from gma import scene as scene_mod
+
+    if log is None:
+        def log(line):
+            print(line, flush=True)
+    t_session = time.perf_counter()
+    if not hasattr(scene, "pma"):
+        scene = scene_mod.load(scene)
+    out = Path(out_dir)
+    pk = load_packing(packing_path)
+    p = scene.particles
+    if len(pk.radii) != p.count or not np.allclose(pk.radii, p.radius, rtol=1e-12):
+        raise ValueError(f"{packing_path}: {len(pk.radii)} spheres of radius {pk.radii[0]} m, the "
+                         f"scene wants {p.count} of {p.radius} m; rebuild the packing")
+    if not np.allclose(pk.box, scene.box0, rtol=1e-9):
+        raise ValueError(f"{packing_path}: box {pk.box.tolist()} differs from the scene's "
+                         f"{list(scene.box0)}; rebuild the packing")
+    if (out / "complete").exists():
+        log(f"{out}: complete already (delete the directory to rerun)")
+        return out
+    writer = record.RecordWriter(out, ENGINE, scene=scene, resume=resume,
+                                 engine_version=ENGINE_VERSION, effects=EFFECTS,
+                                 engines_used=ENGINES_USED)
+    law = kernel.Law.from_scene(scene)
+    path = scene.compaction_steps()
+    probe_steps = scene.probe_steps()
+    probe_index = {s: j for j, s in enumerate(probe_steps)}
+    K = len(path)
+    done = writer.completed_steps()
+    tangents = TangentTable(out / "tangent.csv", done)
+    want_hessian = scene.pma.probes in ("hessian", "both")
+    want_relax = scene.pma.probes in ("relax", "both")
+
+    if done:
+        last = max(done)
+        if sorted(done) != list(range(last + 1)):
+            raise record.RecordError(f"{out}/steps.csv: steps {sorted(done)} are not 0..{last}")
+        ck = writer.state_path(last, ".npz")
+        if not ck.exists():
+            raise record.RecordError(f"{ck}: checkpoint of the last complete step {last} is "
+                                     f"missing; delete {out} to start over")
+        x = load_checkpoint(ck)
+        start = last + 1
+        A_prev, c_prev, _, _ = _die(scene.box0, path[last])
+        log(f"pma: resuming {scene.name} after step {last} (eps33 = {path[last]:.4f}), "
+            f"{K - start} steps left")
+    else:
+        x = np.array(pk.positions, dtype=float)
+        start = 0
+        A_prev, c_prev, _, _ = _die(scene.box0, 0.0)
+        log(f"pma: compacting {scene.name}: {p.count} spheres, {K} steps to eps33 = "
+            f"{path[-1]:.4f}, {len(probe_steps)} probe points ({scene.pma.probes})")
+
+    A0, c0, pts0, nrm0 = _die(scene.box0, path[start] if start < K else 0.0)
+    system = System(pk.radii, law, pts0, nrm0, c0)
+    timings = {"compaction_s": 0.0, "probes_relax_s": 0.0, "tangent_s": 0.0}
+    step_times = []
+    for k in range(start, K):
+        t_step = time.perf_counter()
+        eps = path[k]
+        A, c, pts, nrm = _die(scene.box0, eps)
+        x = _premap(A_prev, c_prev, x, A, c)
+        system.set_walls(pts, nrm, c)
+        where = f"step {k} (eps33 = {eps:.4f})"
+        r = system.relax(x, scene.pma.tolerance, scene.pma.max_iterations)
+        x = r.x.reshape(-1, 3)
+        check_state(system, x, where)
+        V = geometry.volume(A)
+        m = system.measure(x, V)
+        stats = geometry.contact_statistics(m["contacts"]["id1"], m["contacts"]["id2"], p.count)
+        timings["compaction_s"] += time.perf_counter() - t_step
+        is_probe = k in probe_index
+        arrays = None
+        probe_note = ""
+        if is_probe or k == 0:
+            arrays = dict(m["contacts"])
+            arrays.update(positions=x, radii=pk.radii, wall_points=pts, wall_normals=nrm,
+                          volume=V, eps33=eps, step=k, energy=m["energy"], sigma=m["sigma"])
+        if is_probe:
+            j = probe_index[k]
+            tan = None
+            phi_e = kernel.strain_derivatives(system.contacts(x), law, x, c, pts, nrm,
+                                              scene.probes.shear_mode).phi_e
+            if want_hessian:
+                t0 = time.perf_counter()
+                tan = system.tangent(x, V, scene.probes.shear_mode)
+                timings["tangent_s"] += time.perf_counter() - t0
+                arrays.update(C_hessian=tan.hessian, C_affine=tan.affine,
+                              C_nonaffine=tan.nonaffine)
+            rows = []
+            if want_relax:
+                t0 = time.perf_counter()
+                rows = relax_probes(system, A, c, x, k, scene, factor=r.factor,
+                                    progress=log if verbose else None)
+                flag_rearrangements(rows, m["energy"], phi_e,
+                                    tangent_K(tan) if tan is not None else None)
+                timings["probes_relax_s"] += time.perf_counter() - t0
+                for row in rows:
+                    row.pop("q", None)
+            flagged = [f"{r_['probe']}{r_['sign']:+d}:{r_['flag']}" for r_ in rows if r_["flag"]]
+            probe_note = (f" | probe point {j + 1}/{len(probe_steps)}"
+                          + (f": C33 = {tan.hessian[2, 2]:.4g} Pa" if tan is not None else "")
+                          + (f", {len(rows)} probes" if rows else "")
+                          + (f", flagged {', '.join(flagged)}" if flagged else "")
+                          + (f", tangent {';'.join(tan.flags)}" if tan is not None and tan.flags else ""))
+            writer.write_contacts(k, arrays)
+            if rows:
+                writer.append_probes(rows)
+            if tan is not None:
+                tangents.append(k, eps, tan)
+        elif k == 0:
+            writer.write_contacts(k, arrays)
+        save_checkpoint(writer.state_path(k, ".npz"), x, k, eps)
+        sec = time.perf_counter() - t_step
+        row = {"step": k, "eps33": eps, "lx": A[0, 0], "ly": A[1, 1], "lz": A[2, 2], "volume": V,
+               "energy_pp": m["energy_pp"], "energy_pw": m["energy_pw"], "energy": m["energy"],
+               "W": m["energy"] / V, "sigma11": m["sigma"][0, 0], "sigma22": m["sigma"][1, 1],
+               "sigma33": m["sigma"][2, 2], "rel_density": scene.particle_volume / V,
+               "n_contacts": stats["n_contacts"], "n_wall_contacts": stats["n_wall_contacts"],
+               "coordination": stats["coordination"], "n_rattlers": stats["n_rattlers"],
+               "residual": m["residual"], "seconds": sec, "converged": bool(r.converged),
+               "iterations": r.iterations, "probe_point": bool(is_probe),
+               "factorizations": r.factorizations, "max_overlap": m["max_overlap"] / system.radius}
+        writer.append_step(row)
+        prior = writer.meta.get("timings", {})
+        writer.write_meta(timings={
+            "total_s": prior.get("total_s", 0.0) + sec,
+            **{key: prior.get(key, 0.0) + (timings[key] if key in timings else 0.0)
+               for key in ("compaction_s", "probes_relax_s", "tangent_s")}})
+        for key in timings:
+            timings[key] = 0.0
+        step_times.append(sec)
+        A_prev, c_prev = A, c
+        elapsed = time.perf_counter() - t_session
+        left = K - 1 - k
+        per_step = float(np.mean(step_times))
+        log(f"step {k}/{K - 1} eps33 = {eps:.4f}: E = {m['energy']:.4e} J, sigma33 = "
+            f"{m['sigma'][2, 2]:.4e} Pa, residual {m['residual']:.1e}, {r.iterations} it"
+            f"{'' if r.converged else ' NOT CONVERGED'} ({sec:.2f} s; elapsed "
+            f"{_fmt_time(elapsed)}, left ~{_fmt_time(per_step * left)}){probe_note}")
+        if stop_after is not None and k >= stop_after:
+            return out
+    total = time.perf_counter() - t_session
+    writer.write_meta(timings={"last_session_s": total}, finished=time.strftime("%Y-%m-%dT%H:%M:%S%z"))
+    _atomic_write(out / "complete", b"")
+    log(f"pma: {scene.name} complete ({_fmt_time(total)} this session); record in {out}")
+    return out
