@@ -53,6 +53,9 @@ def parse(argv):
                         "if it runs with another count")
     p.add_argument("--stop-after", type=int, default=None,
                    help="stop (exit 0, no 'complete') after committing this step (tests, studies)")
+    p.add_argument("--debug-dt-factor", type=float, default=None,
+                   help="tests only: fixed time step of this many PWaveTimeSteps, time stepper off "
+                        "(a large factor makes the relaxation diverge)")
     return p.parse_args(argv)
 
 
@@ -166,6 +169,11 @@ def main(argv):
         sim.load(ck)
         first = k + 1
         print(f"{sc.name}: resuming after step {k} (eps33 = {path[k]}) from {ck}", flush=True)
+    if args.debug_dt_factor:
+        sim.stepper.dead = True
+        O.dt = args.debug_dt_factor * sim.utils.PWaveTimeStep()
+        print(f"compact.py: debug: fixed dt = {args.debug_dt_factor} x PWaveTimeStep = {O.dt:.3e} s",
+              flush=True)
     rec.write_meta(engine_version=version, effects=yadelib.effects(sc),
                    engines_used=sim.engines_used(), functors=sim.functors_used(),
                    wall_thickness=sim.thickness, threads=int(O.numThreads),
@@ -189,7 +197,7 @@ def main(argv):
             if k > 0 and sc.yade.affine_premap:
                 sim.set_positions(yadelib.box_map(sim.A, sim.c, A1, c1, sim.positions()))
             sim.place_walls(A1, c1)
-            st, info = sim.relax(where)
+            st, info = sim.relax(where, progress=lambda m: print(m, flush=True))
         except yadelib.Divergence as exc:
             fail(3, f"{exc}; the record is intact up to step {k - 1}")
         t_relax += info["seconds"]

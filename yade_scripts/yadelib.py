@@ -463,12 +463,13 @@ class Sim:
 
     # --- relaxation ---
 
-    def relax(self, where: str) -> tuple[State, dict]:
+    def relax(self, where: str, progress=None, every: float = 30.0) -> tuple[State, dict]:
         """Relax with fixed walls until residual < tolerance (checked every check_every steps).
 
         Velocities are zeroed first (quasi-static: each increment starts at
         rest).  Returns (state, info) with info = converged, iterations (DEM
         steps, measure steps included), seconds.  Raises Divergence.
+        ``progress(message)`` is called every ``every`` seconds of a long one.
         """
         y = self.scene.yade
         t0 = time.time()
@@ -477,6 +478,7 @@ class Sim:
         st = self.state()
         e_start = st.energy
         steps = 0
+        t_print = t0
         while st.residual >= y.tolerance and steps < y.max_steps:
             n = min(y.check_every, y.max_steps - steps)
             self.O.run(n, True)
@@ -486,6 +488,10 @@ class Sim:
                                 float(self.utils.maxOverlapRatio()) if st.q["n_contacts"] else 0.0,
                                 self.kinetic(), st.energy, e_start, self.energy_floor,
                                 f"{where}, after {steps} relaxation steps")
+            if progress is not None and time.time() - t_print > every:
+                t_print = time.time()
+                progress(f"  {where}: relaxing, {steps} steps, {t_print - t0:.0f} s, residual "
+                         f"{st.residual:.1e} (tolerance {y.tolerance:g}), E = {st.energy:.3e} J")
         info = {"converged": bool(st.residual < y.tolerance), "iterations": self.O.iter - it0,
                 "seconds": time.time() - t0}
         return st, info
