@@ -1,7 +1,7 @@
 r"""Fit the five GMA parameters (Kn, Ks, a20, a40, a'20) to a measured stiffness.
 
 Data
-    The measured C (6, 6) Voigt, Pa, or a :class:`gma.probes.ProbeResult`) is
+    The measured C ((6, 6) Voigt, Pa, or a :class:`gma.probes.ProbeResult`) is
     projected onto transverse isotropy (:func:`gma.tensors.ti_projection`);
     the data are its components ``components`` (default :data:`TI6` = C11,
     C33, C44, C12, C13 and C66 = (C11 - C12)/2).  C66 is in by default
@@ -33,19 +33,21 @@ Constraints
 Globality
     1. Exact inverse.  For fixed a'20 = c the compliance is bilinear,
        S = s_n H(a20, a40; c) + s_s B(a20, a40; c) with H, B affine in (a20,
-       a40) (s_n = 1/Kn, s_s = 1/Ks; gma.model.parts), so the five TI
+       a40) (s_n = 1/Kn, s_s = 1/Ks; gma.model.parts), and a40 enters only as
+       a40 (s_n - s_s) (G = H + B does not depend on a40).  So the five TI
        compliances S11, S33, S44, S12, S13 of the data are linear in
-       u = (s_n, s_s, a20 s_n, a20 s_s, a40 s_n, a40 s_s): M(c) u = S.  Its
-       solutions form a line u0 + tau z; the two bilinear consistency
-       conditions u3 u2 = u4 u1 and u5 u2 = u6 u1 are quadratics in tau and
-       have a common root iff their resultant R(c) vanishes.  R is scanned on
-       a grid of c over [-1.05, 2.05] (245 points), each sign change refined
-       by Brent's method, each root turned into (Kn, Ks, a20, a40, a'20) and
-       polished by least squares on the five components.  A feasible
-       solution with max |relative residual| < EXACT_TOL is an exact inverse
-       (``exact=True``): objective 0, the global minimum; all exact
-       solutions are found (up to two roots of R within one grid cell), and
-       more than one feasible is flagged ``non_unique``.
+       v = (s_n, s_s, a20 s_n, a20 s_s, a40 (s_n - s_s)): M(c) v = S, a 5x5
+       system, and a solution needs the one consistency condition
+       g(c) = v[2] v[1] - v[3] v[0] = 0 (the same a20 from both columns).
+       g is evaluated on a grid of c over [-1.05, 2.05] (245 points), each
+       sign change refined by Brent's method, each root turned into (Kn, Ks,
+       a20, a40, a'20) and polished by least squares on the six components.
+       A feasible solution that matches every component to EXACT_TOL is an
+       exact inverse (``exact=True``): objective 0, the global minimum.  All
+       roots of g are found except two within one grid cell (0.0127 in a'20);
+       more than one feasible solution is flagged ``non_unique``.  When g
+       vanishes identically (Kn = Ks: a family of solutions) a few members
+       are taken.
     2. Otherwise (no feasible exact solution, C not positive definite, or
        fewer/more components), multi-start: the cost is evaluated in closed
        form on a deterministic grid of 9 ratios Ks/Kn x 17 fabrics x 7 a'20
@@ -64,17 +66,22 @@ Uncertainty
     orthotropic components, so the six TI data are correlated) the
     covariance is the sandwich  cov = A W Sigma_d W A^T, A = pinv(J);
     without, cov = s^2 pinv(J^T J) with s^2 = |r|^2 / (m - n) when m > n and
-    |r| > 0; otherwise zero and the flag ``no_uncertainty``.  sd_Kn =
+    the fit is not exact; otherwise zero and the flag ``no_uncertainty``.  sd_Kn =
     Kn sd(log Kn) (likewise Ks); ``corr`` is the correlation matrix.
 
 Identifiability
-    Singular values of J (in theta): ``condition`` = s_max / s_min (inf when
-    rank deficient), ``rank`` with tolerance 1e-10 s_max, ``weak_direction``
-    the right singular vector of s_min.  ``identifiable`` = condition <
-    IDENT_COND (1e8); flags ``not_identifiable`` / ``weakly_identifiable``
-    (condition > WEAK_COND = 1e4: a relative data error e moves the
-    parameters by up to condition * e).  Example: at Kn = Ks, S = s G with G
-    independent of a40 (and S12 = S13 = 0), so a40 is not identifiable.
+    Singular values of J (in theta, restricted to the tangent space of the
+    active constraints): ``condition`` = s_max / s_min (inf when rank
+    deficient), ``rank`` with tolerance 1e-10 s_max, ``weak_direction`` the
+    right singular vector of s_min (in theta).  ``identifiable`` = full rank
+    and condition < IDENT_COND (1e8); flags ``not_identifiable`` /
+    ``weakly_identifiable`` (condition > WEAK_COND = 1e4: a relative data
+    error e can move the parameters by up to condition * e).  Examples: at
+    Kn = Ks, S = s delta_ik (N^-1 F N^-1)_jl with F = int n n xi: a40 drops
+    out and a20, a'20 enter through two numbers only (rank 3); at
+    Ks/Kn = 1e-8, C is rank one plus O(Ks) and one combination of (Ks,
+    a20, a40) is carried by the O(Ks/Kn) part of C11, C13, C33 only
+    (condition ~ 1e8); at Ks -> 0 (active) a20, a40 enter through one number.
 
 No load
     A measured C with max |TI component| <= zero_floor (default 1e-3 Pa) or
@@ -114,6 +121,9 @@ RATIO_ACTIVE = 1e-10
 #: the polish reaches ~1e-14; 1e-9 leaves room for Ks/Kn ~ 1e-8, where the
 #: data themselves carry ~1e-8 relative round-off in C66.
 EXACT_TOL = 1e-9
+#: In the exactness test a component's scale is at least this times the largest
+#: (the model's round-off in a component that should vanish is ~1e-16 of it).
+EXACT_FLOOR = 1e-6
 #: Constraint violation accepted for an exact solution (then projected onto F).
 FEAS_TOL = 1e-9
 #: Distance to a bound / positivity margin reported as an active constraint.
@@ -121,6 +131,8 @@ ACTIVE_TOL = 1e-6
 #: Stiffness (Pa) at or below which there is no load-bearing network.
 ZERO_FLOOR = 1e-3
 REL_FLOOR = 1e-12
+#: The exact-solution search stops after this many distinct feasible solutions.
+MAX_EXACT = 6
 WEAK_COND = 1e4
 IDENT_COND = 1e8
 _C_GRID = np.linspace(A20P_BOUNDS[0] - 0.05, A20P_BOUNDS[1] + 0.05, 245)
@@ -366,19 +378,30 @@ def exact_candidates(ti: dict, method: str = "closed") -> list:
     scale = float(np.linalg.norm(s))
     s = s / scale
     try:
-        _, g = _consistency(_moment_grid(method), s)
+        v, g = _consistency(_moment_grid(method), s)
     except np.linalg.LinAlgError:
         return []
+    # g at round-off level: |g| against the size of its two terms
+    noise = np.abs(g) <= 1e-10 * (np.abs(v[:, 2] * v[:, 1]) + np.abs(v[:, 3] * v[:, 0]) + 1e-300)
     out = []
 
     def g_at(c):
         return float(_consistency(_moment_matrix(c, method), s)[1])
 
+    if noise.mean() > 0.5:
+        # g = 0 along the whole range: a family of solutions (e.g. Kn = Ks, where
+        # S depends on a20 and a'20 only through N^-1 F N^-1); a few of them.
+        picks = np.flatnonzero(noise)[np.linspace(0, noise.sum() - 1, 6).astype(int)]
+        for k in picks:
+            cand = _candidate(float(_C_GRID[k]), s, scale, method)
+            if cand is not None and all(np.isfinite(cand)):
+                out.append(cand)
+        return out
     for k in range(len(_C_GRID) - 1):
         g0, g1 = g[k], g[k + 1]
         if g0 == 0.0:
             roots = [_C_GRID[k]]
-        elif g0 * g1 < 0:
+        elif g0 * g1 < 0 and not (noise[k] and noise[k + 1]):
             try:
                 roots = [brentq(g_at, _C_GRID[k], _C_GRID[k + 1], xtol=1e-15, rtol=1e-15)]
             except (ValueError, RuntimeError, np.linalg.LinAlgError):
@@ -503,6 +526,13 @@ class _Problem:
         return res.x, float(res.cost * 2.0)
 
 
+def _is_exact(theta, d6: np.ndarray, big: float, method: str) -> bool:
+    """All six TI components matched to EXACT_TOL relative (EXACT_FLOOR of the largest
+    as the scale of a component that is zero but for round-off)."""
+    f = _components(model_stiffness(theta, method), TI6)
+    return bool(np.max(np.abs(f - d6) / np.maximum(np.abs(d6), EXACT_FLOOR * big)) < EXACT_TOL)
+
+
 def _feasible_theta(theta, tol=FEAS_TOL):
     a, b, c = theta[2], theta[3], theta[4]
     ok = (ti_min(a, b) >= -tol and A20P_BOUNDS[0] - tol <= c <= A20P_BOUNDS[1] + tol
@@ -613,6 +643,7 @@ def fit(C, *, sd=None, components=TI6, weights="relative", method: str = "closed
     notes = []
 
     # 1. exact inverse
+    d6 = np.array([meas.ti[k] for k in TI6])
     exact_sols = []
     infeasible = []
     if exact_inverse:
@@ -627,12 +658,14 @@ def fit(C, *, sd=None, components=TI6, weights="relative", method: str = "closed
                 continue
             if not np.all(np.isfinite(th)):
                 continue
-            r = ex.resid_theta(th)
-            if np.max(np.abs(r)) < EXACT_TOL and _feasible_theta(th):
+            if _is_exact(th, d6, big, method) and _feasible_theta(th):
                 th = _project_theta(th)
-                if np.max(np.abs(ex.resid_theta(th))) < EXACT_TOL:
+                if _is_exact(th, d6, big, method):
                     if not any(np.allclose(th, s, rtol=1e-6, atol=1e-6) for s in exact_sols):
                         exact_sols.append(th)
+                    if len(exact_sols) >= MAX_EXACT:
+                        notes.append(f"stopped after {MAX_EXACT} exact solutions")
+                        break
                     continue
             infeasible.append(th)
         prob.nfev += ex.nfev
@@ -650,10 +683,7 @@ def fit(C, *, sd=None, components=TI6, weights="relative", method: str = "closed
 
     # snap to bounds that are reached to within ACTIVE_TOL
     res_final = prob.resid_theta(theta)
-    d6 = np.array([meas.ti[k] for k in TI6])
-    exact = bool(exact_sols) or bool(
-        np.max(np.abs(_components(model_stiffness(theta, method), TI6) - d6)
-               / np.maximum(np.abs(d6), rel_floor * big)) < EXACT_TOL)
+    exact = bool(exact_sols) or _is_exact(theta, d6, big, method)
     active, grads = _active(theta)
     if active:
         flags.append("constraint_active")
