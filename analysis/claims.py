@@ -19,7 +19,7 @@ from typing import Callable
 import numpy as np
 import pandas as pd
 
-from analysis.data import EngineRun, path_energy_stress, probe_energy_stress
+from analysis.data import EngineRun, path_energy_stress, probe_energy_stress, three_stages
 
 HOLDS = "holds"
 FAILS = "does not hold"
@@ -41,8 +41,8 @@ PATH_REL_TOL = 0.05
 COUPLING_SPREAD_TOL = 0.10
 #: "very close to zero" shear: max(C44, C55, C66) / max(C11, C22, C33) at every probe point.
 SHEAR_RATIO_TOL = 0.10
-#: Monotonic: no step against the trend larger than this many combined standard deviations
-#: (sd_ columns), or, without them, than this fraction of the value.
+#: Monotonic: no step against the trend larger than both this many combined standard
+#: deviations (sd_ columns) and this fraction of the value (1 % is below what a plot shows).
 MONOTONIC_SD = 2.0
 MONOTONIC_REL = 0.01
 #: The asymptotes at the densest point: a20 within 0.05 of -0.50 and a40 within 0.2 of 2.00
@@ -95,20 +95,19 @@ def _need_record(run: EngineRun) -> Outcome | None:
     return None
 
 
-def _need_fit(run: EngineRun, cols=()) -> Outcome | None:
+def _fitted(run: EngineRun, cols) -> tuple[pd.DataFrame | None, Outcome | None]:
+    """(rows of fit.csv with finite ``cols``, by eps33; None) or (None, why not testable)."""
     if not run.has_fit:
-        return Outcome("n/a", UNTESTABLE, f"no {run.label} fit table (run `make fit "
-                       f"ENGINE={run.engine}`)")
+        return None, Outcome("n/a", UNTESTABLE, f"no {run.label} fit table (run `make fit "
+                             f"ENGINE={run.engine}`)")
     missing = [c for c in cols if c not in run.fit.columns]
     if missing:
-        return Outcome("n/a", UNTESTABLE, f"fit.csv lacks {missing}")
-    return None
-
-
-def _fit_rows(run: EngineRun, cols) -> pd.DataFrame:
+        return None, Outcome("n/a", UNTESTABLE, f"fit.csv lacks {missing}")
     f = run.fit.sort_values("eps33")
-    ok = np.all(np.isfinite(f[list(cols)].to_numpy(float)), axis=1)
-    return f[ok]
+    f = f[np.all(np.isfinite(f[list(cols)].to_numpy(float)), axis=1)]
+    if not len(f):
+        return None, Outcome("n/a", UNTESTABLE, f"no fitted point with finite {', '.join(cols)}")
+    return f, None
 
 
 # --- sigma_33 -------------------------------------------------------------------------------
@@ -153,10 +152,9 @@ def check_stress(run: EngineRun) -> Outcome:
 # --- the stiffness components ------------------------------------------------------------
 def check_coupling(run: EngineRun) -> Outcome:
     cols = ("C12", "C13", "C23")
-    miss = _need_fit(run, cols)
+    f, miss = _fitted(run, cols)
     if miss:
         return miss
-    f = _fit_rows(run, cols)
     c = f[list(cols)].to_numpy(float)
     mean = c.mean(axis=1)
     ok = mean > 0
@@ -165,8 +163,8 @@ def check_coupling(run: EngineRun) -> Outcome:
     spread = (c.max(axis=1) - c.min(axis=1))[ok] / mean[ok]
     k = int(np.argmax(spread))
     worst, at = float(spread[k]), float(f["eps33"].to_numpy()[ok][k])
-    value = f"max spread {_fmt(100 * worst, 2)} % (eps33 = {at:.3f}), median " \
-            f"{_fmt(100 * float(np.median(spread)), 2)} %"
+    value = f"max spread {_fmt(100 * worst)} % (eps33 = {at:.3f}), median " \
+            f"{_fmt(100 * float(np.median(spread)))} %"
     if worst <= COUPLING_SPREAD_TOL:
         return Outcome(value, HOLDS, f"spread within {COUPLING_SPREAD_TOL:.0%} at all "
                        f"{int(ok.sum())} points")
@@ -176,10 +174,9 @@ def check_coupling(run: EngineRun) -> Outcome:
 
 def check_shear(run: EngineRun) -> Outcome:
     cols = ("C11", "C22", "C33", "C44", "C55", "C66")
-    miss = _need_fit(run, cols)
+    f, miss = _fitted(run, cols)
     if miss:
         return miss
-    f = _fit_rows(run, cols)
     normal = f[["C11", "C22", "C33"]].to_numpy(float).max(axis=1)
     shear = f[["C44", "C55", "C66"]].to_numpy(float).max(axis=1)
     ok = normal > 0
@@ -196,17 +193,17 @@ def check_shear(run: EngineRun) -> Outcome:
 
 # --- monotonic trends -----------------------------------------------------------------------
 def monotonic_violations(y, sd=None, direction: int = +1) -> tuple[int, float]:
-    """(count, worst) of steps of ``y`` against ``direction`` larger than the tolerance
-    (MONOTONIC_SD combined sd, else MONOTONIC_REL of |y|); worst in units of the tolerance."""
+    """(count, worst) of steps of ``y`` against ``direction`` larger than the tolerance;
+    worst in units of the tolerance.  The tolerance of a step is the larger of
+    MONOTONIC_REL of |y| and (when ``sd`` is given) MONOTONIC_SD combined sd."""
     y = np.asarray(y, float)
     if y.size < 2:
         return 0, 0.0
     d = direction * np.diff(y)
-    if sd is not None and np.isfinite(sd).all() and np.any(np.asarray(sd) > 0):
-        sd = np.asarray(sd, float)
-        tol = MONOTONIC_SD * np.sqrt(sd[1:] ** 2 + sd[:-1] ** 2)
-    else:
-        tol = MONOTONIC_REL * np.maximum(np.abs(y[1:]), np.abs(y[:-1]))
+    tol = MONOTONIC_REL * np.maximum(np.abs(y[1:]), np.abs(y[:-1]))
+    if sd is not None:
+        sd = np.nan_to_num(np.asarray(sd, float), nan=0.0)
+        tol = np.maximum(tol, MONOTONIC_SD * np.sqrt(sd[1:] ** 2 + sd[:-1] ** 2))
     tol = np.maximum(tol, 1e-300)
     bad = -d > tol
     worst = float(np.max(-d / tol)) if bad.any() else 0.0
@@ -214,10 +211,9 @@ def monotonic_violations(y, sd=None, direction: int = +1) -> tuple[int, float]:
 
 
 def _monotone(run: EngineRun, names, direction=+1) -> Outcome:
-    miss = _need_fit(run, names)
+    f, miss = _fitted(run, names)
     if miss:
         return miss
-    f = _fit_rows(run, names)
     if len(f) < 3:
         return Outcome(f"{len(f)} points", UNTESTABLE, "fewer than three fitted probe points")
     vals, fails = [], []
@@ -228,8 +224,8 @@ def _monotone(run: EngineRun, names, direction=+1) -> Outcome:
         if n:
             fails.append(f"{p} falls {n} time(s) by more than the tolerance (worst "
                          f"{worst:.1f}x)")
-    tol = f"{MONOTONIC_SD:g} sd" if all("sd_" + p in f for p in names) else \
-        f"{MONOTONIC_REL:.0%}"
+    tol = f"max({MONOTONIC_SD:g} sd, {MONOTONIC_REL:.0%})" if all("sd_" + p in f for p in names) \
+        else f"{MONOTONIC_REL:.0%}"
     if fails:
         return Outcome("; ".join(vals), FAILS, "; ".join(fails))
     return Outcome("; ".join(vals), HOLDS, f"no fall beyond {tol} over {len(f)} points")
@@ -245,12 +241,9 @@ def check_a20p_monotonic(run: EngineRun) -> Outcome:
 
 def check_fabric_asymptote(run: EngineRun) -> Outcome:
     names = ("a20", "a40")
-    miss = _need_fit(run, names)
+    f, miss = _fitted(run, names)
     if miss:
         return miss
-    f = _fit_rows(run, names)
-    if not len(f):
-        return Outcome("n/a", UNTESTABLE, "no fitted point")
     a20, a40, e = float(f["a20"].iloc[-1]), float(f["a40"].iloc[-1]), float(f["eps33"].iloc[-1])
     value = f"at eps33 = {e:.3f}: a20 = {a20:.3f}, a40 = {a40:.3f}"
     problems = []
@@ -284,13 +277,9 @@ def xi_argmin_deg(a20: float, a40: float, n: int = 9001) -> float:
 
 def check_xi_min_45(run: EngineRun) -> Outcome:
     names = ("a20", "a40")
-    miss = _need_fit(run, names)
+    f, miss = _fitted(run, names)
     if miss:
         return miss
-    f = _fit_rows(run, names)
-    if not len(f):
-        return Outcome("n/a", UNTESTABLE, "no fitted point")
-    from analysis.data import three_stages
     angles = []
     for i in three_stages(f):
         angles.append((float(f.at[i, "eps33"]), xi_argmin_deg(f.at[i, "a20"], f.at[i, "a40"])))
@@ -304,14 +293,11 @@ def check_xi_min_45(run: EngineRun) -> Outcome:
 
 
 def check_positive(run: EngineRun) -> Outcome:
+    from gma.distribution import ti_min, ti_min_p
     names = ("a20", "a40", "a20p")
-    miss = _need_fit(run, names)
+    f, miss = _fitted(run, names)
     if miss:
         return miss
-    from gma.distribution import ti_min, ti_min_p
-    f = _fit_rows(run, names)
-    if not len(f):
-        return Outcome("n/a", UNTESTABLE, "no fitted point")
     m = np.asarray(ti_min(f["a20"].to_numpy(float), f["a40"].to_numpy(float)))
     mp = np.asarray(ti_min_p(f["a20p"].to_numpy(float)))
     value = f"min of 4 pi xi = {_fmt(float(m.min()))}, of 4 pi xi' = {_fmt(float(mp.min()))}"
@@ -395,21 +381,23 @@ def closed_form_differences(params: pd.DataFrame) -> dict:
         if rel_p.max() > worst["printed"]:
             i, j = np.unravel_index(int(np.argmax(rel_p)), rel_p.shape)
             worst["printed"] = float(rel_p.max())
-            worst["entry"] = f"S{i + 1}{j + 1}"
+            i, j = min(i, j), max(i, j)
+            entry = f"S{i + 1}{j + 1}"
+            worst["entry"] = {"S55": "S44 = S55", "S44": "S44 = S55", "S22": "S11 = S22",
+                              "S23": "S13 = S23"}.get(entry, entry)
             worst["eps33"] = float(r.get("eps33", math.nan))
     return worst
 
 
 def check_closed_form(run: EngineRun) -> Outcome:
     names = ("Kn", "Ks", "a20", "a40", "a20p")
-    miss = _need_fit(run, names)
+    f, miss = _fitted(run, names)
     if miss:
         return miss
     try:
         import gma.model  # noqa: F401
     except ImportError as exc:
         return Outcome("n/a", UNTESTABLE, f"gma.model is not available ({exc})")
-    f = _fit_rows(run, names)
     f = f[f["Kn"] > 0]
     if not len(f):
         return Outcome("n/a", UNTESTABLE, "no fitted point with Kn > 0")
@@ -429,7 +417,7 @@ def check_closed_form(run: EngineRun) -> Outcome:
         return Outcome(value, HOLDS, f"within {CLOSED_FORM_TOL:g} at {d['n']} fitted points"
                        + extra)
     known = (" (gma.model: the printed S44 lacks a factor a20 in its 45 (5 - 20 a'20 - a'20^2)"
-             " / Ks term)") if d["entry"] in ("S44", "S55") else ""
+             " / Ks term)") if "S44" in d["entry"] else ""
     return Outcome(value, FAILS, f"the printed Eq. (Eq-Sij-Trans) differs from the integral form "
                    f"by up to {d['printed']:.3g} in {d['entry']}{known}; the gma.model closed "
                    f"form agrees with the integral to {d['closed']:.1g}" + extra)
@@ -440,12 +428,9 @@ def check_fit(run: EngineRun) -> Outcome:
     normal = ("C11", "C22", "C33", "C12", "C13", "C23")
     shear = ("C44", "C55", "C66")
     cols = [f"err_{c}" for c in normal]
-    miss = _need_fit(run, cols)
+    f, miss = _fitted(run, cols)
     if miss:
         return miss
-    f = _fit_rows(run, cols)
-    if not len(f):
-        return Outcome("n/a", UNTESTABLE, "no fitted point")
     err = f[cols].abs()
     worst = float(err.to_numpy().max())
     col = err.max().idxmax()[4:]
@@ -482,15 +467,16 @@ CLAIMS: tuple[Claim, ...] = (
           f"point (shear reported, not judged)", check_fit),
     Claim("k_monotonic",
           "l^2 rho_c k_n and l^2 rho_c k_s rise smoothly and monotonically",
-          f"no fall of Kn or Ks between successive probe points beyond {MONOTONIC_SD:g} combined "
-          f"sd (or {MONOTONIC_REL:.0%} without sd)", check_k_monotonic),
+          f"no fall of Kn or Ks between successive probe points larger than both "
+          f"{MONOTONIC_SD:g} combined sd and {MONOTONIC_REL:.0%} of the value", check_k_monotonic),
     Claim("fabric_asymptote",
           "a20 and a40 are monotonic and tend to -0.50 and 2.00",
           f"at the densest point (eps33 = 0.41) |a20 + 0.50| <= {A20_TOL} and |a40 - 2.00| <= "
           f"{A40_TOL}, and both monotonic (as above)", check_fabric_asymptote),
     Claim("a20p_monotonic",
           "a'20 increases monotonically",
-          f"no fall of a'20 beyond {MONOTONIC_SD:g} combined sd (or {MONOTONIC_REL:.0%})",
+          f"no fall of a'20 larger than both {MONOTONIC_SD:g} combined sd and "
+          f"{MONOTONIC_REL:.0%} of the value",
           check_a20p_monotonic),
     Claim("xi_min_45",
           "xi has its minimum at 45 degrees from the compaction axis",

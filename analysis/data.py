@@ -135,6 +135,15 @@ def load_engine(run_dir, engine: str) -> EngineRun:
                              f"running); the report shows the steps recorded so far")
     fit = _read_csv(run_dir / "fit.csv", run, "fit table")
     if fit is not None:
+        if run.record is not None and len(run.record.steps):
+            # eps33 and rel_density from the record when the fit table lacks them
+            need = [c for c in ("eps33", "rel_density") if c not in fit.columns]
+            if need:
+                fit = fit.merge(run.record.steps[["step"] + need], on="step", how="left")
+        if "eps33" not in fit.columns:
+            run.problems.append(f"{run_dir / 'fit.csv'}: no eps33 column and no record to "
+                                f"take it from; ignored")
+            fit = None
         run.fit = fit
     if (run_dir / "tangent.csv").exists():
         run.tangent = _read_csv(run_dir / "tangent.csv", run, "tangent table")

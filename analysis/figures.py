@@ -18,6 +18,7 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
+from matplotlib.ticker import NullFormatter  # noqa: E402
 
 from analysis.data import C_COMPONENTS, ENGINE_LABELS, PARAM_LABELS, PARAMS  # noqa: E402
 
@@ -217,7 +218,7 @@ def fig_params(fits: dict, path, bands: dict | None = None) -> Path:
             ax.set_xlabel(xlabel)
             ax.grid(alpha=0.3)
             if drawn:
-                ax.legend(fontsize=7, ncol=2)
+                ax.legend(fontsize=7, ncol=2, loc="best")
             else:
                 _note(ax, "no fit table")
         ax1.set_ylabel(f"mechano-geometrical coefficient ({unit})")
@@ -225,8 +226,8 @@ def fig_params(fits: dict, path, bands: dict | None = None) -> Path:
         if d2:
             for target, lab in ((-0.5, "-0.50"), (2.0, "2.00")):
                 ax2.axhline(target, color="#999999", lw=0.8, ls="-.")
-                ax2.annotate(f"paper's limit {lab}", (ax2.get_xlim()[0], target), fontsize=7,
-                             color="#777777", va="bottom")
+                ax2.annotate(f"paper's limit {lab}", (ax2.get_xlim()[1], target), fontsize=7,
+                             color="#777777", va="bottom", ha="right")
     fig.suptitle("Fitted GMA parameters (bands: one standard deviation)", fontsize=11)
     return _save(fig, path)
 
@@ -253,39 +254,50 @@ def fig_distributions(stages: dict, path) -> Path:
     angle is measured from axis 3 (up); the dotted circle is the isotropic 1/(4 pi).
     """
     n_rows = max([len(v) for v in stages.values()] + [1])
-    fig = _new((8.0, 3.3 * n_rows))
+    fig = _new((8.0, 3.9 * n_rows))
     theta = np.linspace(0.0, 2.0 * math.pi, 721)
     iso = np.full_like(theta, 1.0 / (4.0 * math.pi))
+    handles = {}
     for r in range(n_rows):
         for c, which in enumerate(("xi'", "xi")):
             ax = fig.add_subplot(n_rows, 2, 2 * r + c + 1, projection="polar")
             ax.set_theta_zero_location("N")
             ax.set_theta_direction(-1)
             ax.plot(theta, iso, color="#999999", ls=":", lw=1)
-            titles = []
+            titles = {}
             for eng, rows in stages.items():
                 if r >= len(rows):
                     continue
                 title, a20, a40, a20p = rows[r]
                 y = xi_prime_curve(theta, a20p) if which == "xi'" else xi_curve(theta, a20, a40)
                 st = _style(eng)
-                ax.plot(theta, np.clip(y, 0.0, None), color=st["color"], ls=st["ls"], lw=1.6,
-                        label=_label(eng))
+                (line,) = ax.plot(theta, np.clip(y, 0.0, None), color=st["color"], ls=st["ls"],
+                                  lw=1.6)
+                handles[_label(eng)] = line
                 if (y < 0).any():
                     ax.plot(theta[y < 0], np.zeros((y < 0).sum()), "x", color=st["color"], ms=3)
                 if which == "xi":
                     half = theta <= math.pi / 2
                     k = int(np.argmin(np.where(half, y, np.inf)))
                     ax.plot([theta[k]], [max(y[k], 0.0)], marker="v", color=st["color"], ms=6)
-                titles.append(f"{_label(eng)}: {title}")
+                titles.setdefault(title, []).append(_label(eng))
             sym = r"$\xi'$" if which == "xi'" else r"$\xi$"
-            ax.set_title(sym + "\n" + "\n".join(titles), fontsize=7.5)
+            if len(titles) == 1:
+                text = f"{sym}   {next(iter(titles))}"
+            else:
+                text = sym + "\n" + "\n".join(f"{', '.join(e)}: {t}" for t, e in titles.items())
+            ax.set_title(text, fontsize=8, pad=14)
+            ax.set_thetagrids(range(0, 360, 45), [f"{a}°" if a <= 180 else f"{360 - a}°"
+                                                  for a in range(0, 360, 45)], fontsize=6.5)
             ax.tick_params(labelsize=6)
-            ax.set_rlabel_position(135)
-            if r == 0 and c == 1:
-                ax.legend(fontsize=6.5, loc="lower right", bbox_to_anchor=(1.35, -0.1))
-    fig.suptitle(r"Directional distributions (angle from the compaction axis 3; "
-                 r"$\blacktriangledown$: minimum of $\xi$ on 0..90$^\circ$)", fontsize=9)
+            ax.set_rlabel_position(112)
+    fig.subplots_adjust(hspace=0.45, wspace=0.3)
+    if handles:
+        fig.legend(list(handles.values()), list(handles), loc="upper right", fontsize=8,
+                   frameon=False)
+    fig.suptitle(r"Directional distributions in a meridian plane (angle from the compaction "
+                 "axis 3, up)" + "\n" + r"dotted: isotropic $1/4\pi$;  $\blacktriangledown$: "
+                 r"minimum of $\xi$ on 0..90$^\circ$", fontsize=9)
     return _save(fig, path)
 
 
@@ -311,12 +323,12 @@ def _contact_count(c: dict) -> np.ndarray:
     return counts
 
 
-def fig_packing(stages: list, path) -> Path:
+def fig_packing(stages: list, path, title: str = "") -> Path:
     """The packing at up to three stages, Fig. 2: a 3-D view (top) and a slice (bottom).
 
     stages: list of (title, contacts dict from Record.contacts(step)).  Colour:
     contacts per particle (walls included).  The slice is |y - y_c| < R through
-    the box centre, drawn as the true section circles.
+    the box centre, drawn as the true section circles (mm).
     """
     from matplotlib.cm import ScalarMappable
     from matplotlib.collections import PatchCollection
@@ -324,18 +336,19 @@ def fig_packing(stages: list, path) -> Path:
     from matplotlib.patches import Circle, Rectangle
 
     n = max(len(stages), 1)
-    fig = _new((4.2 * n, 8.2))
+    fig = _new((4.0 * n + 1.0, 7.6))
     norm = Normalize(vmin=0, vmax=12)
     cmap = matplotlib.colormaps["viridis"]
     if not stages:
         _note(fig.add_subplot(111), "no contact files")
         return _save(fig, path)
-    bounds0 = _box_bounds(stages[0][1])
-    for k, (title, c) in enumerate(stages):
-        pos = np.asarray(c["positions"], float)
-        rad = np.asarray(c["radii"], float)
+    mm = 1e3
+    bounds0 = _box_bounds(stages[0][1]) * mm
+    for k, (stage_title, c) in enumerate(stages):
+        pos = np.asarray(c["positions"], float) * mm
+        rad = np.asarray(c["radii"], float) * mm
         cnt = _contact_count(c)
-        b = _box_bounds(c)
+        b = _box_bounds(c) * mm
         ax = fig.add_subplot(2, n, k + 1, projection="3d")
         # marker area (pt^2) of a sphere's diameter, the box spanning ~170 pt of the panel
         size = (0.8 * 170.0 * 2.0 * rad / (bounds0[0, 1] - bounds0[0, 0])) ** 2
@@ -343,7 +356,6 @@ def fig_packing(stages: list, path) -> Path:
                    s=np.clip(size, 0.5, 400), depthshade=True, edgecolors="none")
         for lims, setter in zip(bounds0, (ax.set_xlim, ax.set_ylim, ax.set_zlim)):
             setter(lims[0], lims[1])
-        # the box: the current top wall as a frame
         x0, x1 = b[0]
         y0, y1 = b[1]
         z1 = b[2, 1]
@@ -352,8 +364,7 @@ def fig_packing(stages: list, path) -> Path:
         ax.set_xticks([])
         ax.set_yticks([])
         ax.set_zticks([])
-        ax.set_title(title, fontsize=9)
-        # slice
+        ax.set_title(stage_title.replace(", ", "\n"), fontsize=9)
         ax2 = fig.add_subplot(2, n, n + k + 1)
         yc = 0.5 * (b[1, 0] + b[1, 1])
         dy = np.abs(pos[:, 1] - yc)
@@ -368,12 +379,16 @@ def fig_packing(stages: list, path) -> Path:
         ax2.set_xlim(bounds0[0])
         ax2.set_ylim(bounds0[2])
         ax2.set_aspect("equal")
-        ax2.set_xlabel("x (m)", fontsize=8)
-        ax2.set_ylabel("z (m)", fontsize=8)
-        ax2.tick_params(labelsize=6)
-        ax2.set_title(f"slice |y - y_c| < R ({int(sel.sum())} spheres)", fontsize=8)
+        ax2.set_xlabel("x (mm)", fontsize=8)
+        if k == 0:
+            ax2.set_ylabel("z (mm)", fontsize=8)
+        ax2.tick_params(labelsize=7)
+        ax2.set_title(f"slice |y - y_c| < R: {int(sel.sum())} spheres", fontsize=8)
+    fig.subplots_adjust(hspace=0.12, wspace=0.15)
     sm = ScalarMappable(norm=norm, cmap=cmap)
     fig.colorbar(sm, ax=fig.axes, shrink=0.5, label="contacts per particle (walls included)")
+    if title:
+        fig.suptitle(title, fontsize=11)
     return _save(fig, path)
 
 
@@ -476,7 +491,7 @@ def fig_micro(fits: dict, path) -> Path:
                     s = f["sd_" + p].to_numpy(float) / div
                     ax.fill_between(f["eps33"], y - s, y + s, color=st["color"], alpha=0.15,
                                     lw=0)
-            if "micro_" + p in f:
+            if "micro_" + p in f and np.isfinite(f["micro_" + p].to_numpy(float)).any():
                 have_micro = True
                 se = micro_se_column(f, p)
                 yerr = None if se is None else f[se].to_numpy(float) / div
@@ -501,6 +516,7 @@ def fig_micro(fits: dict, path) -> Path:
             "  the contact normals weighted s_n |l|^2,\n"
             "Kn = l^2 rho_c times the |l|^2-weighted\n"
             "  harmonic mean of k_n.", fontsize=8, va="top", family="monospace")
+    fig.subplots_adjust(hspace=0.35)
     fig.suptitle("Fitted GMA parameters against those measured on the contacts", fontsize=11)
     return _save(fig, path)
 
@@ -567,6 +583,7 @@ def fig_affine(tangent: pd.DataFrame | None, fits: dict, path) -> Path:
         if any(len(line.get_xdata()) and np.isfinite(line.get_ydata()).any()
                for line in ax.lines):
             ax.set_yscale("log")
+            ax.yaxis.set_minor_formatter(NullFormatter())
         else:
             _note(ax, "no positive values" if sources else "no affine data")
         ax.grid(alpha=0.3, which="both")

@@ -85,7 +85,7 @@ def to_markdown(doc: Doc) -> str:
             lines += ["| " + " | ".join(_md_cell(c) for c in r) + " |" for r in rows]
             out.append("\n".join(lines))
         elif b[0] == "fig":
-            out.append(f"![{b[2].split('.')[0]}]({b[1].name})\n\n*{b[2]}*")
+            out.append(f"![{b[1].stem}]({b[1].name})\n\n*{b[2]}*")
     return "\n\n".join(out) + "\n"
 
 
@@ -367,7 +367,7 @@ def _packing_stages(sr: SceneRuns):
             except Exception as exc:  # RecordError: an unreadable contacts file
                 r.notes.append(str(exc))
                 continue
-            out.append((f"{r.label}: eps33 = {float(eps.loc[s]):.3f}, "
+            out.append((f"eps33 = {float(eps.loc[s]):.3f}, "
                         f"rel. density {float(rho.loc[s]):.3f}", c))
         if out:
             return e, out
@@ -472,7 +472,7 @@ def _micro_table(doc: Doc, sr: SceneRuns):
             rows.append(cells)
     if rows:
         doc.p("Fitted / contact-measured (`micro_`) parameters at the first, middle and densest "
-              "point (n/a: no estimate; the contacts are frictionless, so gma.micro gives no Ks):")
+              "point (n/a: no `micro_` estimate in fit.csv; gma.micro estimates no Ks, the contacts being frictionless):")
         doc.table(["engine", "eps33"] + list(PARAMS), rows)
 
 
@@ -558,7 +558,8 @@ def build_report(scene: str, runs=("runs",), out="reports") -> dict:
     eng, stages = _packing_stages(sr)
     body.h(3, "The packing (paper Fig. 2)")
     if stages:
-        figures["packing"] = figs.fig_packing(stages, out_dir / FIGURE_FILES["packing"])
+        figures["packing"] = figs.fig_packing(stages, out_dir / FIGURE_FILES["packing"],
+                                              f"The packing ({sr.engines[eng].label})")
         body.fig(figures["packing"], f"The packing ({sr.engines[eng].label}) at the recorded "
                  f"contact steps nearest the paper's stages (eps33 = 0, 0.26 and the end): 3-D "
                  f"view and a slice through the box centre, coloured by contacts per particle.")

@@ -276,6 +276,28 @@ def test_missing_fit_table_is_reported(tmp_path):
     assert _is_png(res["figures"]["stress"])
 
 
+def test_unloaded_rows_and_missing_columns(tmp_path):
+    """fit.csv rows without parameters (an unjammed point) and without sd_ / micro_ /
+    rel_density columns: the report builds and the claims use the rows that have values."""
+    write_synthetic(tmp_path / "runs", engines=("yade",), tangent=False)
+    path = tmp_path / "runs" / SCENE / "yade" / "fit.csv"
+    fit = pd.read_csv(path)
+    fit = fit[[c for c in fit.columns if not c.startswith(("sd_", "micro_"))
+               and c != "rel_density"]]
+    for c in ("Kn", "Ks", "a20", "a40", "a20p") + tuple("fit_" + c for c in C_COMPONENTS):
+        fit.loc[0, c] = math.nan
+    fit.loc[0, "flags"] = "no_load_bearing"
+    fit.to_csv(path, index=False)
+    res = build_report(SCENE, runs=[tmp_path / "runs"], out=tmp_path / "reports")
+    for key in ("params", "distributions", "micro", "stiffness"):
+        assert _is_png(res["figures"][key])
+    assert "affine" not in res["figures"]
+    got = {item["claim"].key: item["outcomes"]["yade"] for item in res["claims"]}
+    assert got["k_monotonic"].verdict == claims_mod.HOLDS
+    assert "4 points" in got["k_monotonic"].why
+    assert "`no_load_bearing` at 1 point(s)" in res["md"].read_text()
+
+
 def test_cli_and_ensemble_bands(tmp_path, capsys):
     write_synthetic(tmp_path / "runs", engines=("pma",), tangent=False, scheme="one-sided")
     write_synthetic(tmp_path / "runs", engines=("pma",), tangent=False, seed=1,
