@@ -46,7 +46,9 @@ residual^2 + noise^2), the three parts also given separately in
 
 ``third_order``  |C+ - C-| / 2, with C+ and C- the one-sided estimates from
     the +h rows alone and from the -h rows alone, both with the reference
-    stress (``sigma`` given).  That is the leading O(h) truncation error of
+    stress: the given ``sigma``, its components not given (the shear ones
+    when only the three normal wall stresses are) taken from the probe
+    stress of the central scheme (else 0).  That is the leading O(h) truncation error of
     the one-sided scheme (the cubic term of the energy).  The central scheme
     cancels that term (its error is O(h^2)), so for it this is a conservative
     bound.  Zero when a sign or the reference stress is missing.
@@ -149,16 +151,17 @@ def _ortho_vector(x: np.ndarray, ij) -> np.ndarray:
     return np.array([M[i, j] for i, j in _ORTHO9_IJ])
 
 
-def _sigma_voigt(sigma) -> np.ndarray | None:
+def _sigma_voigt(sigma):
+    """(Voigt (6,) or None, (6,) bool: which components were given)."""
     if sigma is None:
-        return None
+        return None, np.zeros(6, bool)
     s = np.asarray(sigma, dtype=float)
     if s.shape == (3, 3):
-        return np.array([s[0, 0], s[1, 1], s[2, 2], s[1, 2], s[0, 2], s[0, 1]])
+        return np.array([s[0, 0], s[1, 1], s[2, 2], s[1, 2], s[0, 2], s[0, 1]]), np.ones(6, bool)
     if s.shape == (3,):
-        return np.concatenate([s, np.zeros(3)])
+        return np.concatenate([s, np.zeros(3)]), np.array([True] * 3 + [False] * 3)
     if s.shape == (6,):
-        return s.copy()
+        return s.copy(), np.ones(6, bool)
     raise ValueError(f"sigma: shape {s.shape}; expected (3, 3), Voigt (6,) or normal (3,)")
 
 
@@ -226,9 +229,10 @@ class ProbeResult:
                    the probes (central/lstsq without sigma) or the one given.
     sigma_known    (6,) bool: which components of ``sigma`` are determined.
     sigma_source   'probes' or 'given'.
-    sigma_wall     (6,) the given stress or None.
-    sigma_mismatch max |sigma - sigma_wall| / |sigma_wall| over the determined
-                   components (0 when not applicable).
+    sigma_wall     (6,) the given stress or None (shear 0 when only the
+                   normal three were given).
+    sigma_mismatch max |sigma - sigma_wall| / max |sigma_wall| over the
+                   components both determined and given (0 when not applicable).
     flags          tuple of flag strings (module docstring).
     scheme, unknowns, n_equations, magnitude (largest |de|).
     """
@@ -418,7 +422,7 @@ def stiffness_from_probes(probes, E0: float, V: float, sigma=None, *, scheme: st
     V = float(V)
     if not V > 0:
         raise ValueError(f"V = {V}: the reference volume must be > 0")
-    sigma_wall = _sigma_voigt(sigma)
+    sigma_wall, sigma_given = _sigma_voigt(sigma)
     if scheme is None:
         try:
             _pairs(data)
@@ -465,7 +469,7 @@ def stiffness_from_probes(probes, E0: float, V: float, sigma=None, *, scheme: st
         flags.insert(0, "no_load_bearing")
         zero = {k: 0.0 for k in ORTHO9}
         sig = sigma_wall if sigma_wall is not None else np.zeros(6)
-        known = np.ones(6, bool) if sigma_wall is not None else np.zeros(6, bool)
+        known = sigma_given.copy()
         return ProbeResult(
             C=np.zeros((6, 6)), components=dict(zero),
             full={k: 0.0 for k in FULL21} if unknowns == "full21" else {},
@@ -495,11 +499,38 @@ def stiffness_from_probes(probes, E0: float, V: float, sigma=None, *, scheme: st
     else:
         e_res = np.zeros(9)
     e_noise = ortho(lin.noise_gain() * noise_sd)
+
+    # --- stress ---
+    if sig_hat is not None:
+        sig = sig_hat
+        known = lin.sigma_known
+        source = "probes"
+    else:
+        sig = sigma_wall
+        known = sigma_given.copy()
+        source = "given"
+    mismatch = 0.0
+    both = known & sigma_given
+    if sigma_wall is not None and source == "probes" and both.any():
+        ref = max(float(np.abs(sigma_wall[both]).max()), 1e-300)
+        mismatch = float(np.abs(sig[both] - sigma_wall[both]).max() / ref)
+        if mismatch > stress_tol:
+            flags.append("stress_mismatch")
+    # Reference stress of the one-sided and asymmetry estimates: the given
+    # components, the probe estimate for the others (e.g. shear next to the
+    # walls' normal stresses).
+    sigma_ref = None
+    if sigma_wall is not None:
+        sigma_ref = sigma_wall.copy()
+        if sig_hat is not None:
+            fill = ~sigma_given & lin.sigma_known
+            sigma_ref[fill] = sig_hat[fill]
+
     e_third = np.zeros(9)
-    if sigma_wall is not None and len(plus_rows) and len(minus_rows):
+    if sigma_ref is not None and len(plus_rows) and len(minus_rows):
         try:
-            cp = _Linear(data, V, "one-sided", ij, sigma_wall, plus_rows)
-            cm = _Linear(data, V, "one-sided", ij, sigma_wall, minus_rows)
+            cp = _Linear(data, V, "one-sided", ij, sigma_ref, plus_rows)
+            cm = _Linear(data, V, "one-sided", ij, sigma_ref, minus_rows)
             if cp.rank == cp.n and cm.rank == cm.n and cp.ij == cm.ij:
                 xp, _, _ = cp.solve(data.energy, E0)
                 xm, _, _ = cm.solve(data.energy, E0)
@@ -509,22 +540,6 @@ def stiffness_from_probes(probes, E0: float, V: float, sigma=None, *, scheme: st
     else:
         notes.append("third-order error not estimated (needs both signs and a given stress)")
     err = np.sqrt(e_third ** 2 + e_res ** 2 + e_noise ** 2)
-
-    # --- stress ---
-    if sig_hat is not None:
-        sig = sig_hat
-        known = lin.sigma_known
-        source = "probes"
-    else:
-        sig = sigma_wall
-        known = np.ones(6, bool)
-        source = "given"
-    mismatch = 0.0
-    if sigma_wall is not None and source == "probes" and known.any():
-        ref = max(float(np.abs(sigma_wall[known]).max()), 1e-300)
-        mismatch = float(np.abs(sig[known] - sigma_wall[known]).max() / ref)
-        if mismatch > stress_tol:
-            flags.append("stress_mismatch")
 
     # --- rearrangement: the energies against the quadratic model ---
     tol_E = 6.0 * noise_sd / V                        # Pa * (strain)^2, per energy
@@ -539,9 +554,9 @@ def stiffness_from_probes(probes, E0: float, V: float, sigma=None, *, scheme: st
                 rearr = True
                 notes.append("energy drop: dW+ + dW- < 0 for probe(s) "
                              + ", ".join(data.names[k] for k in pl[q < -tol_E * math.sqrt(6.0)]))
-            if sigma_wall is not None:
-                qp = dW[pl] - g_all[pl] @ sigma_wall
-                qm = dW[mi] - g_all[mi] @ sigma_wall
+            if sigma_ref is not None:
+                qp = dW[pl] - g_all[pl] @ sigma_ref
+                qm = dW[mi] - g_all[mi] @ sigma_ref
                 bad = np.abs(qp - qm) > asymmetry_tol * np.abs(qp + qm) + 2.0 * tol_E
                 if np.any(bad):
                     rearr = True
@@ -562,9 +577,9 @@ def stiffness_from_probes(probes, E0: float, V: float, sigma=None, *, scheme: st
                         notes.append("odd parts of pair probe(s) disagree with the singles")
         except ValueError:
             pass
-    if scheme != "central" and sigma_wall is not None:
+    if scheme != "central" and sigma_ref is not None:
         sel = plus_rows if scheme == "one-sided" else np.arange(len(dW))
-        q1 = dW[sel] - g_all[sel] @ sigma_wall
+        q1 = dW[sel] - g_all[sel] @ sigma_ref
         if np.any(q1 < -tol_E * math.sqrt(2.0)):
             rearr = True
             notes.append("energy drop below the linear term for probe(s) "

@@ -58,7 +58,7 @@ def test_isotropy():
     assert r.exact and r.identifiable
     assert abs(r.params["a20"]) < 1e-12 and abs(r.params["a40"]) < 1e-12
     assert abs(r.params["a20p"]) < 1e-12
-    # isotropic static GMA: C11 = 2 (2 Kn + 3 Ks) / 5 ... both K's from lam, mu
+    # an isotropic GMA C with the fitted Kn, Ks is the given C
     Kn, Ks = r.params["Kn"], r.params["Ks"]
     iso = model.stiffness(model.TIParams(Kn, Ks))
     assert np.allclose(iso, C, rtol=1e-12, atol=1e-6)

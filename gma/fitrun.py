@@ -1,0 +1,206 @@
+"""The fit table of a run record: ``runs/<scene>/<engine>/fit.csv``.
+
+For every probe point (a step with rows in probes.csv and a row in
+steps.csv) :func:`fit_record`
+
+1. reconstructs C from the probe energies (:func:`gma.probes.stiffness_from_probes`):
+   E_0 = steps.energy, V = steps.volume (the reference volume of the point),
+   sigma = (sigma11, sigma22, sigma33) from the walls (shear taken as 0: the
+   walls are frictionless), the scheme of the scene (meta.scene.probes.scheme;
+   if the rows do not fit it, the scheme the rows allow);
+2. fits the five GMA parameters to it (:func:`gma.fit.fit`), with the probe
+   error estimates as measurement errors;
+3. adds the contact estimates of :func:`gma.micro.estimate` (prefix
+   ``micro_``) when the step has a contacts file.
+
+Columns (one row per probe point; no NaN and no inf anywhere)::
+
+    step, eps33, rel_density,
+    C11 C22 C33 C44 C55 C66 C12 C13 C23       measured (Pa)
+    Kn, Ks, a20, a40, a20p                    fitted (Pa, Pa, -, -, -)
+    fit_C11 .. fit_C23                        the fitted model's components (Pa)
+    err_C11 .. err_C23                        (fit - measured) / |measured|
+    flags                                     ';'-joined (probes and fit)
+    sd_Kn, sd_Ks, sd_a20, sd_a40, sd_a20p     parameter standard deviations
+    then: ti_C11 ti_C33 ti_C44 ti_C12 ti_C13 ti_C66 (the TI data of the fit),
+    err_ti_*, sd_C11 .. sd_C23 (probe error estimates, Pa), exact (0/1),
+    n_exact, objective, condition, rank, identifiable (0/1), active
+    (';'-joined), margin_xi, margin_xip, corr_<p>_<q> (upper triangle),
+    symmetry_defect, probe_condition, probe_scheme, sigma11_probe ..
+    sigma12_probe (Pa, the probe stress; 0 where not determined),
+    stress_mismatch, volume, energy, micro_* (gma.micro.estimate).
+
+Values that would be undefined are 0 with a flag instead of NaN:
+``no_load_bearing`` (unjammed point: C = 0, parameters 0), ``micro_none``
+(micro estimates NaN: no usable contact), ``micro_missing`` (no contacts
+file at that step, while others have one), ``probe_error`` (probe rows
+that no scheme accepts), ``nonfinite:<column>`` (anything else); an
+infinite condition number is written as 1e300.
+"""
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from gma import micro
+from gma.conventions import VOIGT_LABELS
+from gma.fit import ORTHO9, PARAM_NAMES, TI6, fit
+from gma.probes import DEFAULT_ENERGY_NOISE, stiffness_from_probes
+
+INF_CONDITION = 1e300
+
+
+def _scheme(meta: dict) -> str | None:
+    sc = (meta or {}).get("scene") or {}
+    return (sc.get("probes") or {}).get("scheme")
+
+
+def _probe_point(rows: pd.DataFrame, step_row, scheme, energy_noise):
+    E0 = float(step_row["energy"])
+    V = float(step_row["volume"])
+    sigma = [float(step_row[k]) for k in ("sigma11", "sigma22", "sigma33")]
+    try:
+        return stiffness_from_probes(rows, E0, V, sigma=sigma, scheme=scheme,
+                                     energy_noise=energy_noise), []
+    except ValueError as exc:
+        first = str(exc)
+    try:
+        res = stiffness_from_probes(rows, E0, V, sigma=sigma, scheme=None,
+                                    energy_noise=energy_noise)
+        return res, [f"scheme {scheme!r} refused ({first}); used {res.scheme!r}"]
+    except ValueError as exc:
+        return None, [f"probe rows unusable: {first}; {exc}"]
+
+
+def fit_row(step_row, rows: pd.DataFrame, scheme=None, contacts=None,
+            energy_noise: float = DEFAULT_ENERGY_NOISE) -> tuple[dict, list]:
+    """One fit.csv row (dict) for a probe point, and notes (list of str)."""
+    out: dict = {"step": int(step_row["step"]), "eps33": float(step_row["eps33"]),
+                 "rel_density": float(step_row["rel_density"])}
+    flags: list[str] = []
+    pr, notes = _probe_point(rows, step_row, scheme, energy_noise)
+    if pr is None:
+        flags += ["probe_error", "no_load_bearing"]
+        C = np.zeros((6, 6))
+        meas_sd = {k: 0.0 for k in ORTHO9}
+        res = fit(C)
+        probe_extra = {"symmetry_defect": 0.0, "probe_condition": 0.0, "probe_scheme": "",
+                       "stress_mismatch": 0.0,
+                       **{f"sigma{lab}_probe": 0.0 for lab in VOIGT_LABELS}}
+    else:
+        flags += list(pr.flags)
+        res = fit(pr)
+        meas_sd = pr.error
+        C = pr.C
+        probe_extra = {"symmetry_defect": pr.symmetry_defect, "probe_condition": pr.condition,
+                       "probe_scheme": pr.scheme, "stress_mismatch": pr.sigma_mismatch,
+                       **{f"sigma{lab}_probe": float(pr.sigma[i]) if pr.sigma_known[i] else 0.0
+                          for i, lab in enumerate(VOIGT_LABELS)}}
+    idx = {"C11": (0, 0), "C22": (1, 1), "C33": (2, 2), "C44": (3, 3), "C55": (4, 4),
+           "C66": (5, 5), "C12": (0, 1), "C13": (0, 2), "C23": (1, 2)}
+    for k in ORTHO9:
+        out[k] = float(C[idx[k]])
+    for p in PARAM_NAMES:
+        out[p] = res.params[p]
+    for k in ORTHO9:
+        out["fit_" + k] = res.fitted[k]
+    for k in ORTHO9:
+        out["err_" + k] = res.rel_error[k]
+    flags += list(res.flags)
+    out["flags"] = ""
+    for p in PARAM_NAMES:
+        out["sd_" + p] = res.sd[p]
+    for k in TI6:
+        out["ti_" + k] = res.measured[k]
+    for k in TI6:
+        out["err_ti_" + k] = res.rel_error["ti_" + k]
+    for k in ORTHO9:
+        out["sd_" + k] = float(meas_sd.get(k, 0.0))
+    out.update({"exact": int(res.exact), "n_exact": res.n_exact, "objective": res.objective,
+                "condition": res.condition if math.isfinite(res.condition) else INF_CONDITION,
+                "rank": res.rank, "identifiable": int(res.identifiable),
+                "active": ";".join(res.active), "margin_xi": res.margin_xi,
+                "margin_xip": res.margin_xip})
+    for i, p in enumerate(PARAM_NAMES):
+        for j in range(i + 1, len(PARAM_NAMES)):
+            out[f"corr_{p}_{PARAM_NAMES[j]}"] = float(res.corr[i, j])
+    out.update(probe_extra)
+    out["volume"] = float(step_row["volume"])
+    out["energy"] = float(step_row["energy"])
+    if contacts is not None:
+        est = micro.estimate(contacts, float(step_row["volume"]))
+        if any(isinstance(v, float) and math.isnan(v) for v in est.values()):
+            flags.append("micro_none")
+        for k, v in est.items():
+            out["micro_" + k] = 0.0 if not math.isfinite(float(v)) else float(v)
+    for k, v in list(out.items()):
+        if isinstance(v, (float, np.floating)) and not math.isfinite(v):
+            out[k] = 0.0
+            flags.append(f"nonfinite:{k}")
+    out["flags"] = ";".join(dict.fromkeys(flags))
+    return out, notes + list(getattr(pr, "notes", ()))
+
+
+def fit_record(record, energy_noise: float = DEFAULT_ENERGY_NOISE) -> pd.DataFrame:
+    """The fit.csv table (module docstring) of a run record.
+
+    ``record``: anything with ``.steps`` and ``.probes`` (DataFrames with the
+    record columns), ``.meta`` (dict; meta['scene']['probes']['scheme'])
+    and optionally ``.contact_steps()`` / ``.contacts(step)``
+    (gma.record.Record).  Rows sorted by step.
+    """
+    steps = record.steps
+    probes = record.probes
+    scheme = _scheme(getattr(record, "meta", {}))
+    contact_steps = set()
+    if hasattr(record, "contact_steps"):
+        contact_steps = set(int(s) for s in record.contact_steps())
+    rows = []
+    if len(probes) == 0 or len(steps) == 0:
+        return pd.DataFrame(columns=["step", "eps33", "rel_density", *ORTHO9, *PARAM_NAMES,
+                                     *("fit_" + k for k in ORTHO9),
+                                     *("err_" + k for k in ORTHO9), "flags",
+                                     *("sd_" + p for p in PARAM_NAMES)])
+    by_step = {int(s): g for s, g in probes.groupby(probes["step"].astype(int))}
+    step_rows = {int(r["step"]): r for _, r in steps.iterrows()}
+    for s in sorted(by_step):
+        if s not in step_rows:
+            continue
+        contacts = record.contacts(s) if s in contact_steps else None
+        row, _ = fit_row(step_rows[s], by_step[s], scheme, contacts, energy_noise)
+        rows.append(row)
+    table = pd.DataFrame(rows)
+    micro_cols = [c for c in table.columns if c.startswith("micro_")]
+    if micro_cols:
+        missing = table[micro_cols].isna().all(axis=1)
+        table[micro_cols] = table[micro_cols].fillna(0.0)
+        table.loc[missing, "flags"] = [";".join(filter(None, (f, "micro_missing")))
+                                       for f in table.loc[missing, "flags"]]
+    return table.reset_index(drop=True)
+
+
+def write_table(table: pd.DataFrame, path) -> Path:
+    """Write ``table`` to ``path`` atomically (temporary file, then rename)."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    table.to_csv(tmp, index=False, float_format="%.17g")
+    os.replace(tmp, path)
+    return path
+
+
+def fit_run_dir(run_dir, out=None) -> int:
+    """``python -m gma fit RUN_DIR``: read the record, write RUN_DIR/fit.csv (or ``out``)."""
+    from gma.record import read_record
+
+    record = read_record(run_dir)
+    table = fit_record(record)
+    path = write_table(table, Path(out) if out else Path(run_dir) / "fit.csv")
+    n_flag = int((table["flags"] != "").sum()) if len(table) else 0
+    n_exact = int(table["exact"].sum()) if "exact" in table else 0
+    print(f"{path}: {len(table)} probe points, {n_exact} fitted exactly, "
+          f"{n_flag} with flags")
+    return 0
