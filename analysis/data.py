@@ -37,6 +37,34 @@ PARAMS = ("Kn", "Ks", "a20", "a40", "a20p")
 PARAM_LABELS = {"Kn": r"$l^2\rho_c k_n$", "Ks": r"$l^2\rho_c k_s$", "a20": r"$a_{20}$",
                 "a40": r"$a_{40}$", "a20p": r"$a'_{20}$"}
 STUDY_COLUMNS = ("engine", "knob", "value", "seconds", "err_C", "err_params")
+# gma.fitrun writes no NaN: an undefined value is 0 with a flag.  Read back, those values are
+# NaN again, so that no figure or claim takes a placeholder 0 for a measurement.
+NO_FIT_FLAGS = ("no_load_bearing", "probe_error")     # parameters, fit_, err_, sd_ undefined
+NO_MICRO_FLAGS = ("micro_none", "micro_missing")      # micro_ undefined
+
+
+def mask_flagged(fit: pd.DataFrame) -> pd.DataFrame:
+    """fit.csv with the placeholder values of flagged rows set to NaN (see NO_FIT_FLAGS).
+
+    The measured C of a no_load_bearing point (0: unjammed) is kept: that zero is real.
+    A ``nonfinite:<column>`` flag sets that column of that row to NaN.
+    """
+    if "flags" not in fit.columns or not len(fit):
+        return fit
+    fit = fit.copy()
+    flags = [set(filter(None, (x.strip() for x in str(v).split(";"))))
+             for v in fit["flags"].fillna("")]
+    fitted = [c for c in fit.columns if c in PARAMS or c.startswith(("fit_", "err_", "sd_"))]
+    micro = [c for c in fit.columns if c.startswith("micro_")]
+    for i, fs in zip(fit.index, flags):
+        if fs & set(NO_FIT_FLAGS):
+            fit.loc[i, fitted] = np.nan
+        if fs & set(NO_MICRO_FLAGS):
+            fit.loc[i, micro] = np.nan
+        for f in fs:
+            if f.startswith("nonfinite:") and f[10:] in fit.columns:
+                fit.loc[i, f[10:]] = np.nan
+    return fit
 
 
 @dataclass
@@ -144,7 +172,7 @@ def load_engine(run_dir, engine: str) -> EngineRun:
             run.problems.append(f"{run_dir / 'fit.csv'}: no eps33 column and no record to "
                                 f"take it from; ignored")
             fit = None
-        run.fit = fit
+        run.fit = None if fit is None else mask_flagged(fit)
     if (run_dir / "tangent.csv").exists():
         run.tangent = _read_csv(run_dir / "tangent.csv", run, "tangent table")
     return run

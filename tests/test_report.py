@@ -277,25 +277,38 @@ def test_missing_fit_table_is_reported(tmp_path):
 
 
 def test_unloaded_rows_and_missing_columns(tmp_path):
-    """fit.csv rows without parameters (an unjammed point) and without sd_ / micro_ /
-    rel_density columns: the report builds and the claims use the rows that have values."""
+    """gma.fitrun writes an unjammed point as zeros with the flag no_load_bearing (and
+    micro_ zeros with micro_missing): those zeros are not taken for values.  Without sd_ /
+    rel_density columns the report builds and the claims use the rows that have values."""
     write_synthetic(tmp_path / "runs", engines=("yade",), tangent=False)
     path = tmp_path / "runs" / SCENE / "yade" / "fit.csv"
     fit = pd.read_csv(path)
-    fit = fit[[c for c in fit.columns if not c.startswith(("sd_", "micro_"))
-               and c != "rel_density"]]
+    fit = fit[[c for c in fit.columns if not c.startswith("sd_") and c != "rel_density"]]
     for c in ("Kn", "Ks", "a20", "a40", "a20p") + tuple("fit_" + c for c in C_COMPONENTS):
-        fit.loc[0, c] = math.nan
-    fit.loc[0, "flags"] = "no_load_bearing"
+        fit.loc[0, c] = 0.0
+    fit.loc[0, "flags"] = "no_load_bearing;micro_missing"
+    fit.loc[0, [c for c in fit.columns if c.startswith("micro_")]] = 0.0
     fit.to_csv(path, index=False)
     res = build_report(SCENE, runs=[tmp_path / "runs"], out=tmp_path / "reports")
     for key in ("params", "distributions", "micro", "stiffness"):
         assert _is_png(res["figures"][key])
-    assert "affine" not in res["figures"]
+    assert _is_png(res["figures"]["affine"])          # from micro_<C>_affine, no tangent.csv
     got = {item["claim"].key: item["outcomes"]["yade"] for item in res["claims"]}
     assert got["k_monotonic"].verdict == claims_mod.HOLDS
     assert "4 points" in got["k_monotonic"].why
+    assert "eps33 = 0.05" not in got["xi_min_45"].value          # the unjammed point is skipped
     assert "`no_load_bearing` at 1 point(s)" in res["md"].read_text()
+
+
+def test_mask_flagged():
+    from analysis.data import mask_flagged
+    f = pd.DataFrame({"step": [1, 2, 3], "C11": [0.0, 5.0, 6.0], "Kn": [0.0, 1.0, 2.0],
+                      "sd_Kn": [0.0, 0.1, 0.1], "micro_a20": [0.1, 0.0, 0.2],
+                      "flags": ["no_load_bearing", "micro_none", "nonfinite:C11"]})
+    m = mask_flagged(f)
+    assert m["C11"].tolist()[:2] == [0.0, 5.0] and math.isnan(m["C11"][2])
+    assert math.isnan(m["Kn"][0]) and math.isnan(m["sd_Kn"][0]) and m["Kn"][1] == 1.0
+    assert math.isnan(m["micro_a20"][1]) and m["micro_a20"][0] == 0.1
 
 
 def test_cli_and_ensemble_bands(tmp_path, capsys):
@@ -338,3 +351,18 @@ def test_pareto_front_and_monotonic_and_bands():
     assert list(band["lo"]) == [1.0, 2.0] and list(band["hi"]) == [3.0, 4.0]
     assert ensemble_band([a], "eps33", "y") is None
     assert abs(claims_mod.xi_argmin_deg(-0.5, 2.0) - 46.6) < 1.0    # u* = 33/70
+
+
+@pytest.mark.slow
+def test_report_from_the_real_fit_table(tmp_path):
+    """End to end with gma.fitrun's own fit.csv (its column names, its flags)."""
+    fitrun = pytest.importorskip("gma.fitrun")
+    write_synthetic(tmp_path / "runs", engines=("pma",), fit=False, tangent=False)
+    fitrun.fit_run_dir(tmp_path / "runs" / SCENE / "pma")
+    res = build_report(SCENE, runs=[tmp_path / "runs"], out=tmp_path / "reports")
+    for key in ("stiffness", "params", "distributions", "micro", "affine"):
+        assert _is_png(res["figures"][key])
+    got = {item["claim"].key: item["outcomes"]["pma"] for item in res["claims"]}
+    for key in ("coupling_equal", "shear_small", "fit_accurate", "k_monotonic", "xi_positive",
+                "xi_min_45", "closed_form", "fabric_asymptote", "a20p_monotonic"):
+        assert got[key].verdict in (claims_mod.HOLDS, claims_mod.FAILS), (key, got[key])
