@@ -46,6 +46,8 @@ def main(argv):
     p.add_argument("--shear-mode", default="", help="tilt or slide (default: the scene's)")
     p.add_argument("--yade", action="append", default=[], metavar="KEY=VALUE",
                    help="override a [yade] setting of the scene")
+    p.add_argument("--rate-steps", type=int, default=0,
+                   help="also time this many plain DEM steps on the base state (steps/s)")
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
 
@@ -94,6 +96,11 @@ def main(argv):
                                   shear_mode, f"h = {h:g}",
                                   progress=None if args.quiet else (lambda m: print(m, flush=True)))
         out["rows"] += rows
+    if args.rate_steps:
+        sim.load(args.state)
+        t1 = time.time()
+        O.run(args.rate_steps, True)
+        out["dem_steps_per_second"] = args.rate_steps / (time.time() - t1)
     out["seconds"] = time.time() - t0
     tmp = args.out + ".tmp"
     with open(tmp, "w") as fh:

@@ -477,6 +477,7 @@ class Sim:
         self.zero_velocities()
         st = self.state()
         e_start = st.energy
+        self._check(st, e_start, f"{where}, before relaxing")
         steps = 0
         t_print = t0
         while st.residual >= y.tolerance and steps < y.max_steps:
@@ -484,10 +485,7 @@ class Sim:
             self.O.run(n, True)
             steps += n
             st = self.state()
-            check_configuration(st.positions, st.forces, self.radius, self.A, self.c,
-                                float(self.utils.maxOverlapRatio()) if st.q["n_contacts"] else 0.0,
-                                self.kinetic(), st.energy, e_start, self.energy_floor,
-                                f"{where}, after {steps} relaxation steps")
+            self._check(st, e_start, f"{where}, after {steps} relaxation steps")
             if progress is not None and time.time() - t_print > every:
                 t_print = time.time()
                 progress(f"  {where}: relaxing, {steps} steps, {t_print - t0:.0f} s, residual "
@@ -495,6 +493,13 @@ class Sim:
         info = {"converged": bool(st.residual < y.tolerance), "iterations": self.O.iter - it0,
                 "seconds": time.time() - t0}
         return st, info
+
+    def _check(self, st: State, e_start: float, where: str) -> None:
+        check_configuration(st.positions, st.forces, self.radius, self.A, self.c,
+                            float(self.utils.maxOverlapRatio()) if st.q["n_contacts"] else 0.0,
+                            self.kinetic(), st.energy, e_start, self.energy_floor, where)
+        if not math.isfinite(st.residual):
+            raise Divergence(f"{where}: the equilibrium residual is {st.residual}")
 
     # --- checkpoints ---
 
