@@ -37,6 +37,10 @@ STRESS_FLOOR = 1e-3
 #: Along the path the difference is a central difference over the compaction increment
 #: (O(increment^2) of a stress that grows like eps^1.5): 5 %.
 PATH_REL_TOL = 0.05
+#: Path steps with |sigma_wall| below this fraction of the largest (or next to one) are skipped,
+#: and at least PATH_MIN_STEPS must remain.
+PATH_FLOOR = 1e-2
+PATH_MIN_STEPS = 3
 #: "almost equal" couplings: (max - min) / mean of C12, C13, C23 at every probe point.
 COUPLING_SPREAD_TOL = 0.10
 #: "very close to zero" shear: max(C44, C55, C66) / max(C11, C22, C33) at every probe point.
@@ -120,9 +124,16 @@ def check_stress(run: EngineRun) -> Outcome:
     parts, verdict, why = [], UNTESTABLE, "no probe '33' rows and fewer than two steps"
     if len(pa):
         big = pa["sigma_wall"].abs().max()
-        sel = pa[pa["sigma_wall"].abs() > STRESS_FLOOR * big] if big > 0 else pa.iloc[:0]
-        sel = sel.iloc[1:-1] if len(sel) > 2 else sel       # the ends are one-sided differences
-        if len(sel):
+        # interior steps (the ends are one-sided differences) whose neighbours carry load too
+        # (a difference across the jamming onset says nothing)
+        loaded = (pa["sigma_wall"].abs() > PATH_FLOOR * big).to_numpy() if big > 0 else \
+            np.zeros(len(pa), bool)
+        inner = np.zeros(len(pa), bool)
+        inner[1:-1] = loaded[:-2] & loaded[1:-1] & loaded[2:]
+        sel = pa[inner]
+        if len(sel) < PATH_MIN_STEPS:
+            why = f"fewer than {PATH_MIN_STEPS} loaded interior steps on the path"
+        else:
             rel_path = float(((sel["sigma_path"] - sel["sigma_wall"]).abs()
                               / sel["sigma_wall"].abs()).max())
             parts.append(f"path: max {_fmt(100 * rel_path, 2)} % over {len(sel)} steps")
@@ -451,7 +462,8 @@ CLAIMS: tuple[Claim, ...] = (
           f"probe '33' energies: (E+ - E-) / (V_t 2h) against the wall stress within "
           f"{STRESS_REL_TOL:.0%} at every probe point (points below {STRESS_FLOOR:g} of the "
           f"largest stress skipped); without probes, dE/deps33 / V0 along the path within "
-          f"{PATH_REL_TOL:.0%}", check_stress),
+          f"{PATH_REL_TOL:.0%} (steps below {PATH_FLOOR:g} of the largest stress, or next to "
+          f"one, skipped)", check_stress),
     Claim("coupling_equal",
           "the coupling components C1122, C1133 and C2233 are almost equal",
           f"(max - min) / mean of C12, C13, C23 within {COUPLING_SPREAD_TOL:.0%} at every probe "

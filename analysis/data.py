@@ -161,6 +161,8 @@ def load_engine(run_dir, engine: str) -> EngineRun:
         if run.record is not None and not (run_dir / "complete").exists():
             run.notes.append(f"{run_dir}: the run is not marked complete (interrupted or still "
                              f"running); the report shows the steps recorded so far")
+    if run.record is None and not (run_dir / "fit.csv").exists():
+        return run                      # the missing record says it all
     fit = _read_csv(run_dir / "fit.csv", run, "fit table")
     if fit is not None:
         if run.record is not None and len(run.record.steps):
