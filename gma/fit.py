@@ -98,8 +98,8 @@ import numpy as np
 from scipy.optimize import brentq, least_squares
 
 from gma import model
-from gma.distribution import (A20P_BOUNDS, ti_argmin, ti_fabric_from_free, ti_free_from_fabric,
-                              ti_gauge, ti_min)
+from gma.distribution import (A20P_BOUNDS, TI_CORNER, ti_argmin, ti_fabric_from_free,
+                              ti_free_from_fabric, ti_gauge, ti_min)
 from gma.tensors import stiffness_to_compliance, ti_projection, ti_stiffness
 
 TI5 = ("C11", "C33", "C44", "C12", "C13")
@@ -481,7 +481,29 @@ class _Problem:
         c = float(np.clip(theta[4], A20P_BOUNDS[0] + 1e-9, A20P_BOUNDS[1] - 1e-9))
         return np.array([theta[0], rho, z[0], z[1], c])
 
-    def solve_interior(self, theta0, tol: float = 1e-15, max_nfev: int = 200):
+    # stage 1 (loose, unconstrained Levenberg-Marquardt): every variable mapped
+    # smoothly onto its open interval, z as in the interior map
+    _RHO_MID = 0.5 * (RHO_BOUNDS[0] + RHO_BOUNDS[1])
+    _RHO_HALF = 0.5 * (RHO_BOUNDS[1] - RHO_BOUNDS[0])
+    _C_MID = 0.5 * (A20P_BOUNDS[0] + A20P_BOUNDS[1])
+    _C_HALF = 0.5 * (A20P_BOUNDS[1] - A20P_BOUNDS[0])
+
+    def _theta_from_u(self, u):
+        a, b = ti_fabric_from_free(u[2:4])
+        rho = self._RHO_MID + self._RHO_HALF * math.tanh(u[1])
+        return np.array([u[0], u[0] + rho, a, b, self._C_MID + self._C_HALF * math.tanh(u[4])])
+
+    def solve_rough(self, theta0, max_nfev: int = 12):
+        """A few Levenberg-Marquardt steps from theta0 (the search stage; MINPACK counts
+        max_nfev in iterations of about n + 1 evaluations)."""
+        y = self.y_from_theta(theta0)
+        u0 = np.array([y[0], math.atanh((y[1] - self._RHO_MID) / self._RHO_HALF), y[2], y[3],
+                       math.atanh((y[4] - self._C_MID) / self._C_HALF)])
+        res = least_squares(lambda u: self.resid_theta(self._theta_from_u(u)), u0, method="lm",
+                            xtol=1e-8, ftol=1e-8, gtol=1e-8, max_nfev=max_nfev)
+        return self._theta_from_u(res.x), float(res.cost * 2.0)
+
+    def solve_interior(self, theta0, tol: float = 1e-13, max_nfev: int = 100):
         y0 = self.y_from_theta(theta0)
         k_lo, k_hi = self.k_bounds()
         y0[0] = min(max(y0[0], k_lo + 1e-9), k_hi - 1e-9)
@@ -493,22 +515,33 @@ class _Problem:
         theta = self.theta_from_y(res.x)
         return theta, float(res.cost * 2.0)
 
-    def solve_boundary(self, theta0):
-        phi0 = math.atan2(theta0[3], theta0[2])
+    def _solve_face(self, theta0, fabric, y_fab0, fab_lo, fab_hi):
+        """(log Kn, rho, *fabric variables, c) with (a20, a40) = fabric(y_fab)."""
+        nf = len(y_fab0)
 
         def th(y):
-            a, b = _boundary_point(y[2])
-            return np.array([y[0], y[0] + y[1], a, b, y[3]])
+            a, b = fabric(y[2:2 + nf])
+            return np.array([y[0], y[0] + y[1], a, b, y[2 + nf]])
 
         rho = float(np.clip(theta0[1] - theta0[0], RHO_BOUNDS[0] + 1e-9, RHO_BOUNDS[1] - 1e-9))
         c = float(np.clip(theta0[4], A20P_BOUNDS[0] + 1e-9, A20P_BOUNDS[1] - 1e-9))
         k_lo, k_hi = self.k_bounds()
-        y0 = np.array([min(max(theta0[0], k_lo + 1e-9), k_hi - 1e-9), rho, phi0, c])
-        lo = [k_lo, RHO_BOUNDS[0], phi0 - math.pi, A20P_BOUNDS[0]]
-        hi = [k_hi, RHO_BOUNDS[1], phi0 + math.pi, A20P_BOUNDS[1]]
+        y0 = np.array([min(max(theta0[0], k_lo + 1e-9), k_hi - 1e-9), rho, *y_fab0, c])
+        lo = [k_lo, RHO_BOUNDS[0], *fab_lo, A20P_BOUNDS[0]]
+        hi = [k_hi, RHO_BOUNDS[1], *fab_hi, A20P_BOUNDS[1]]
         res = least_squares(lambda y: self.resid_theta(th(y)), y0, bounds=(lo, hi),
-                            method="trf", xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=200)
+                            method="trf", xtol=1e-13, ftol=1e-13, gtol=1e-13, max_nfev=60)
         return th(res.x), float(res.cost * 2.0)
+
+    def solve_boundary(self, theta0):
+        """On the boundary of F: (a20, a40) = d(phi) / g(d(phi))."""
+        phi0 = math.atan2(theta0[3], theta0[2])
+        return self._solve_face(theta0, lambda y: _boundary_point(y[0]), [phi0],
+                                [phi0 - math.pi], [phi0 + math.pi])
+
+    def solve_corner(self, theta0):
+        """At the corner of F (xi = 0 at the poles and on the equator)."""
+        return self._solve_face(theta0, lambda y: TI_CORNER, [], [], [])
 
     def k_bounds(self):
         """log K range: e^+-60 around the data scale (C is proportional to the K's)."""
@@ -652,6 +685,9 @@ def fit(C, *, sd=None, components=TI6, weights="relative", method: str = "closed
                       TI6, method)
         for cand in exact_candidates(meas.ti, method):
             th0 = theta_from_params(cand)
+            if not _feasible_theta(th0, tol=1e-3):
+                infeasible.append(th0)             # clearly outside: only a start
+                continue
             try:
                 th, _ = ex.polish_free(th0)
             except (ValueError, OverflowError, np.linalg.LinAlgError):
@@ -792,7 +828,7 @@ def _multistart(prob: _Problem, meas: Measured, names, w, d, infeasible, n_start
     best, best_cost = None, math.inf
     for th0 in starts:
         try:
-            th, c = prob.solve_interior(th0, tol=1e-9, max_nfev=40)
+            th, c = prob.solve_rough(th0)
         except (ValueError, OverflowError, np.linalg.LinAlgError):
             continue
         if c < best_cost:
@@ -800,19 +836,25 @@ def _multistart(prob: _Problem, meas: Measured, names, w, d, infeasible, n_start
     if best is None:                                     # pragma: no cover - defensive
         best = starts[0] if starts else np.array([0.0, 0.0, 0.0, 0.0, 0.0])
         best_cost = float(np.sum(prob.resid_theta(best) ** 2))
+    rough = best
     try:
-        th, c = prob.solve_interior(best)
+        th, c = prob.solve_interior(rough, max_nfev=60)
         if c <= best_cost:
             best, best_cost = th, c
     except (ValueError, OverflowError, np.linalg.LinAlgError):
         pass
-    if float(ti_min(best[2], best[3])) < 1e-3:
-        try:
-            thb, cb = prob.solve_boundary(best)
-            if cb <= best_cost:
-                best, best_cost = thb, cb
-        except (ValueError, OverflowError, np.linalg.LinAlgError):
-            pass
+    # near the boundary of F: the optimum on the boundary itself, and at the corner
+    if float(ti_min(best[2], best[3])) < 1e-2:
+        faces = [prob.solve_boundary]
+        if math.hypot(best[2] - TI_CORNER[0], best[3] - TI_CORNER[1]) < 0.2:
+            faces.append(prob.solve_corner)
+        for solve in faces:
+            try:
+                thb, cb = solve(rough if ti_min(rough[2], rough[3]) < 1e-2 else best)
+                if cb <= best_cost:
+                    best, best_cost = thb, cb
+            except (ValueError, OverflowError, np.linalg.LinAlgError):
+                pass
     # snap to bounds reached
     snapped = best.copy()
     for bound in A20P_BOUNDS:
