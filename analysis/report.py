@@ -155,6 +155,14 @@ def _g(x, digits=4) -> str:
     return "n/a" if not math.isfinite(x) else f"{x:.{digits}g}"
 
 
+def _count(x) -> str:
+    try:
+        x = float(x)
+    except (TypeError, ValueError):
+        return str(x)
+    return f"{int(x):,}" if math.isfinite(x) and x.is_integer() else _g(x)
+
+
 def _seconds(x) -> str:
     try:
         x = float(x)
@@ -276,8 +284,13 @@ def _machine_section(doc: Doc, sr: SceneRuns, report_seconds: float):
     engines = [e for e in ENGINES if sr.engines[e].record is not None]
     rows = []
     for k in stages:
-        rows.append([k] + [_seconds(_flatten(sr.engines[e].meta.get("timings", {}) or {})
-                                    .get(k, math.nan)) for e in engines])
+        # 'seconds_relax', 'compaction_s' are times; 'dem_steps', 'invocations' are counts
+        fmt = _seconds if ("second" in k.lower() or k.lower().endswith(("_s", "time"))) else _count
+        rows.append([f"`{k}`"] + [fmt(_flatten(sr.engines[e].meta.get("timings", {}) or {})
+                                       .get(k, math.nan)) for e in engines])
+    if any("threads" in sr.engines[e].meta for e in engines):
+        rows.append(["threads"] + [str(sr.engines[e].meta.get("threads", "n/a"))
+                                   for e in engines])
     if engines:
         rows.append(["sum of steps.csv `seconds`"] + [
             _seconds(sr.engines[e].steps["seconds"].sum()) if sr.engines[e].has_record

@@ -147,7 +147,8 @@ def write_synthetic(root: Path, engines=("yade", "pma"), fit=True, tangent=True,
                 "n_contacts": 300 + 40 * step, "n_wall_contacts": 30, "coordination": 4 + step / 3,
                 "n_rattlers": max(0, 20 - 2 * step), "residual": 1e-10, "seconds": 0.5,
                 "converged": 1, "iterations": 10, "probe_point": int(probe_point)})
-        w.write_meta(timings={"packing": 1.2, "compaction": 42.0, "probes": 17.5})
+        w.write_meta(timings={"seconds_packing": 1.2, "seconds_compaction": 42.0,
+                              "seconds_probes": 17.5, "dem_steps": 250000}, threads=1)
         (root / scene_name / eng / "complete").write_text("done\n")
         if fit:
             pd.DataFrame(fit_rows).to_csv(root / scene_name / eng / "fit.csv", index=False)
@@ -194,7 +195,7 @@ def test_report_writes_md_html_and_every_figure(full_report):
     md = res["md"].read_text()
     for fname in FIGURE_FILES.values():
         assert f"]({fname})" in md
-    for word in ("nproc", "memory", "yade-synthetic 1.0", "pma-synthetic 1.0", "compaction",
+    for word in ("nproc", "memory", "yade-synthetic 1.0", "pma-synthetic 1.0", "42 s", "250,000",
                  "What accuracy costs", _scene().hash):
         assert word in md, word
     assert "missing" not in md.split("## The paper's claims")[0].lower().replace(
