@@ -10,14 +10,15 @@ YADE    := yade
 VENV_STAMP := .venv/.installed
 YADE_STAMP := .venv/.yade-checked
 
-.PHONY: help setup setup-python setup-yade packing compact fit report study bench test \
-        test-fast clean clean-runs
+.PHONY: help setup setup-python setup-yade packing compact fit report report-only study bench \
+        test test-fast clean clean-runs
 .DELETE_ON_ERROR:
 
 help:
 	@echo "make report  [SCENE=small]           compact (both engines) -> fit -> report"
 	@echo "make compact [SCENE=small] [ENGINE=yade|pma] [THREADS=n]"
 	@echo "make fit     [SCENE=small] [ENGINE=yade|pma]"
+	@echo "make report-only [SCENE=small]       the report from whatever records exist now"
 	@echo "make study   [SCENE=small]           what accuracy costs in time"
 	@echo "make bench                           speed figures (printed and CSV)"
 	@echo "make test                            the whole test suite (what CI runs)"
@@ -63,6 +64,17 @@ $(RUN)/pma/complete: scenes/$(SCENE).toml $(RUN)/packing.npz | $(VENV_STAMP)
 fit: $(RUN)/$(ENGINE)/fit.csv
 $(RUN)/%/fit.csv: $(RUN)/%/complete | $(VENV_STAMP)
 	$(PYTHON) -m gma fit $(RUN)/$*
+
+# The report of a scene from both engines' fit tables (each built when missing or stale).
+ENGINES ?= yade pma
+REPORT  := reports/$(SCENE)/report.md
+report: $(REPORT)
+$(REPORT): $(foreach e,$(ENGINES),$(RUN)/$(e)/fit.csv) $(wildcard reports/$(SCENE)/study.csv) \
+           $(wildcard analysis/*.py) | $(VENV_STAMP)
+	$(PYTHON) -m analysis report $(SCENE) --runs runs --out reports
+# The report from whatever exists now (a missing engine or fit is stated in the report).
+report-only: | $(VENV_STAMP)
+	$(PYTHON) -m analysis report $(SCENE) --runs runs --out reports
 
 test: setup
 	$(PYTHON) -m pytest -q
