@@ -83,10 +83,14 @@ Identifiability
     a20, a40) is carried by the O(Ks/Kn) part of C11, C13, C33 only
     (condition ~ 1e8); at Ks -> 0 (active) a20, a40 enter through one number.
 
-No load
+No load, no fit
     A measured C with max |TI component| <= zero_floor (default 1e-3 Pa) or
     flagged ``no_load_bearing`` upstream gives all parameters 0 and the
-    flag ``no_load_bearing``; nothing raises and nothing is NaN.
+    flag ``no_load_bearing``; nothing raises and nothing is NaN.  A measured
+    C so far from positive definite that no positive model does better than
+    C = 0 (the infimum is Kn -> 0) gives parameters 0 and ``no_positive_fit``;
+    a TI projection that is not positive definite is flagged
+    ``measured_not_positive_definite`` (no model C can match it).
 """
 from __future__ import annotations
 
@@ -716,8 +720,12 @@ def fit(C, *, sd=None, components=TI6, weights="relative", method: str = "closed
             notes.append(f"{len(exact_sols)} feasible exact solutions")
     else:
         theta, cost = _multistart(prob, meas, names, w, d, infeasible, n_starts, method)
+        if cost >= float(np.sum((w * d) ** 2)) * (1.0 - 1e-9):
+            # no positive model beats C = 0: the infimum is Kn -> 0, not a fit
+            return _empty(meas, names, ["no_positive_fit"] + flags, rel_floor * big)
+    if np.linalg.eigvalsh(ti_stiffness(*(meas.ti[k] for k in TI5))).min() <= 0:
+        flags.append("measured_not_positive_definite")
 
-    # snap to bounds that are reached to within ACTIVE_TOL
     res_final = prob.resid_theta(theta)
     exact = bool(exact_sols) or _is_exact(theta, d6, big, method)
     active, grads = _active(theta)
@@ -810,18 +818,28 @@ def _multistart(prob: _Problem, meas: Measured, names, w, d, infeasible, n_start
     cost = ((w * (kn[:, None] * F - d)) ** 2).sum(axis=1)
     order = np.argsort(cost)
     starts = []
-    for k in order:
-        if kn[k] <= 0:
-            continue
+
+    def add(k, kn_k):
         th = th_grid[k].copy()
-        th[0] = math.log(kn[k])
+        th[0] = math.log(kn_k)
         th[1] += th[0]
         # distinct fabric / a'20 / ratio
-        if any(np.linalg.norm(th[1:] - th[0] - (s[1:] - s[0])) < 1e-9 for s in starts):
-            continue
-        starts.append(th)
+        if not any(np.linalg.norm(th[1:] - th[0] - (s[1:] - s[0])) < 1e-9 for s in starts):
+            starts.append(th)
+
+    for k in order:
         if len(starts) >= n_starts:
             break
+        if kn[k] > 0:
+            add(k, kn[k])
+    if len(starts) < n_starts:
+        # C = 0 beats every grid shape (the data are far from positive definite):
+        # the shapes closest to a positive Kn, at the data's scale
+        scale = math.sqrt(float(np.sum((w * d) ** 2)))
+        for k in np.argsort(-num / np.sqrt(den)):
+            if len(starts) >= n_starts:
+                break
+            add(k, scale / math.sqrt(den[k]))
     for th in infeasible:
         starts.append(_project_theta(th))
     # stage 1: every start, loosely; stage 2: the best, tightly
@@ -870,11 +888,18 @@ def _multistart(prob: _Problem, meas: Measured, names, w, d, infeasible, n_start
     return best, best_cost
 
 
-def _empty(meas: Measured, names, flags) -> FitResult:
+def _empty(meas: Measured, names, flags, floor: float | None = None) -> FitResult:
+    """All parameters 0 (no load-bearing network, or no positive fit): fitted C = 0;
+    rel_error -1 per component when ``floor`` is given (the scale floor), else 0."""
     z = {k: 0.0 for k in PARAM_NAMES}
     fitted = {k: 0.0 for k in ORTHO9 + TI6}
-    rel = {k: 0.0 for k in ORTHO9}
-    rel.update({f"ti_{k}": 0.0 for k in TI6})
+    if floor is None:
+        rel = {k: 0.0 for k in ORTHO9}
+        rel.update({f"ti_{k}": 0.0 for k in TI6})
+    else:
+        rel = {k: -float(meas.C[_IDX[k]]) / max(abs(float(meas.C[_IDX[k]])), floor)
+               for k in ORTHO9}
+        rel.update({f"ti_{k}": -meas.ti[k] / max(abs(meas.ti[k]), floor) for k in TI6})
     return FitResult(
         params=z, measured=dict(meas.ti), fitted=fitted, rel_error=rel,
         residuals=np.zeros(len(names)), objective=0.0, exact=False, n_exact=0, solutions=(),

@@ -138,6 +138,15 @@ def test_not_positive_definite_C():
     assert not r.exact and _finite(r)
     assert any(s.startswith("Ks/Kn<") for s in r.active)
     assert r.params["Kn"] > 0 and r.params["Ks"] > 0
+    assert "measured_not_positive_definite" in r.flags
+
+
+def test_no_positive_fit():
+    """A negative definite C: no positive model beats C = 0; zeros and the flag."""
+    r = F.fit(-ti_stiffness(1e9, 1.2e9, 3e8, 4e8, 4e8))
+    assert "no_positive_fit" in r.flags and _finite(r)
+    assert all(v == 0.0 for v in r.params.values())
+    assert all(r.rel_error["ti_" + k] == pytest.approx(1.0) for k in ("C11", "C33", "C44"))
 
 
 def test_multistart_beats_brute_force():
