@@ -432,3 +432,18 @@ def test_divergence_stops_with_step_and_cause_and_keeps_the_record(tmp_path, yad
     rows = _rows(out / "steps.csv")
     assert [int(r_["step"]) for r_ in rows] == list(range(failed))
     assert not (out / "complete").exists()
+
+
+def test_threads_option_restarts_yade_with_that_many_threads(tmp_path, yade_exe, tiny_packing):
+    """OpenMP threads are fixed when YADE starts: --threads 2 under -j1 restarts it with -j2."""
+    pk = tmp_path / "packing.npz"
+    tiny_packing.save(pk)
+    out = tmp_path / "run"
+    r = _run(_yade_cmd(COMPACT, "--scene", SCENES / "tiny.toml", "--packing", pk, "--out", out,
+                       "--threads", 2, "--stop-after", 0), timeout=120)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    assert "restarting as yade -n -x -j2" in r.stdout
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["threads"] == 2
+    assert [int(x["step"]) for x in _rows(out / "steps.csv")] == [0]
+    assert not (out / "complete").exists()
