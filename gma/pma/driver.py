@@ -73,6 +73,10 @@ MAX_OVERLAP = 0.5
 # this fraction of it is a rearrangement (an energy drop).  Smooth changes differ
 # from the prediction by O(h / strain of the contacts) ~ 1 % at h = 1e-4.
 REARRANGEMENT_TOL = 0.1
+# Compaction increments: L-BFGS until the residual is below this, then Newton
+# (measured on the small scene: 10-30x faster than Newton alone, whose
+# factorisations are wasted on the long rearrangement paths after an increment).
+FIRST_ORDER_UNTIL = 1e-5
 # Energy noise of a converged relaxation relative to E0 (round-off and the
 # residual tolerance): the absolute floor of the rearrangement test.
 ENERGY_NOISE = 1e-10
@@ -191,6 +195,11 @@ def check_state(system: System, x, where: str) -> None:
 # --------------------------------------------------------------------------
 # probes
 
+def contact_keys(c: kernel.Contacts) -> np.ndarray:
+    """Sorted int64 keys of a contact set (pairs i * N + j, walls -1 - (6 p + w))."""
+    return np.sort(np.concatenate([c.i * np.int64(c.n) + c.j, -1 - (6 * c.wp + c.ww)]))
+
+
 def probe_signs(scheme: str) -> tuple[int, ...]:
     return (1, -1) if scheme == "central" else (1,)
 
@@ -199,7 +208,10 @@ def relax_probes(system: System, A, c, x_eq, step: int, scene, factor=None, prog
     """Relax every perturbation of the scene's probe set from the equilibrium x_eq.
 
     Returns probes.csv rows (record.PROBE_COLUMNS + energy_pp, energy_pw,
-    volume, magnitude); the system's walls are restored afterwards.
+    volume, magnitude, contacts_changed = contacts made or broken relative to
+    the equilibrium: a contact onset within +/- h makes the energy non-smooth
+    there, so probe and Hessian C differ by more than O(h^2)); the system's
+    walls are restored afterwards.
     """
     pr = scene.probes
     h = pr.magnitude
@@ -207,6 +219,7 @@ def relax_probes(system: System, A, c, x_eq, step: int, scene, factor=None, prog
     base_walls = (system.wall_points, system.wall_normals, system.centre)
     total = len(PROBE_SETS[pr.set]) * len(probe_signs(pr.scheme))
     done = 0
+    keys0 = contact_keys(system.contacts(x_eq))
     try:
         for name, unit in PROBE_SETS[pr.set]:
             for sign in probe_signs(pr.scheme):
@@ -226,7 +239,8 @@ def relax_probes(system: System, A, c, x_eq, step: int, scene, factor=None, prog
                        "seconds": time.perf_counter() - t0,
                        "flag": "" if r.converged else "not_converged",
                        "energy_pp": epp, "energy_pw": epw, "volume": geometry.volume(A2),
-                       "magnitude": h}
+                       "magnitude": h,
+                       "contacts_changed": int(len(np.setxor1d(keys0, contact_keys(cc))))}
                 rows.append(row)
                 done += 1
                 if progress:
@@ -378,7 +392,8 @@ def compact(scene, packing_path, out_dir, resume: bool = True, verbose: bool = F
         x = _premap(A_prev, c_prev, x, A, c)
         system.set_walls(pts, nrm, c)
         where = f"step {k} (eps33 = {eps:.4f})"
-        r = system.relax(x, scene.pma.tolerance, scene.pma.max_iterations)
+        r = system.relax(x, scene.pma.tolerance, scene.pma.max_iterations,
+                         first_order_until=FIRST_ORDER_UNTIL)
         x = r.x.reshape(-1, 3)
         check_state(system, x, where)
         V = geometry.volume(A)
@@ -436,7 +451,8 @@ def compact(scene, packing_path, out_dir, resume: bool = True, verbose: bool = F
                "coordination": stats["coordination"], "n_rattlers": stats["n_rattlers"],
                "residual": m["residual"], "seconds": sec, "converged": bool(r.converged),
                "iterations": r.iterations, "probe_point": bool(is_probe),
-               "factorizations": r.factorizations, "max_overlap": m["max_overlap"] / system.radius}
+               "factorizations": r.factorizations, "first_order_evaluations": r.fallback_iterations,
+               "max_overlap": m["max_overlap"] / system.radius}
         writer.append_step(row)
         prior = writer.meta.get("timings", {})
         writer.write_meta(timings={

@@ -221,10 +221,16 @@ def wall_contact_points(c: Contacts, positions) -> np.ndarray:
 # --------------------------------------------------------------------------
 # Hessian
 
-def pair_blocks(c: Contacts, law: Law) -> np.ndarray:
-    """(M, 3, 3) d2E/dx_j2 of each sphere-sphere contact: k u u^T - (f/d)(I - u u^T)."""
+def pair_blocks(c: Contacts, law: Law, geometric: bool = True) -> np.ndarray:
+    """(M, 3, 3) d2E/dx_j2 of each sphere-sphere contact: k u u^T - (f/d)(I - u u^T).
+
+    ``geometric=False`` drops the (negative) prestress term: k u u^T, the
+    positive semi-definite Gauss-Newton part.
+    """
     _, f, k = _law(law.n_pp, c.g)
     uu = c.u[:, :, None] * c.u[:, None, :]
+    if not geometric:
+        return k[:, None, None] * uu
     t = (f / c.d)[:, None, None]
     return (k[:, None, None] + t) * uu - t * np.eye(3)
 
@@ -235,20 +241,22 @@ def wall_blocks(c: Contacts, law: Law) -> np.ndarray:
     return k[:, None, None] * c.normal[:, :, None] * c.normal[:, None, :]
 
 
-def hessian(c: Contacts, law: Law, free=None, pp_mask=None, pw_mask=None) -> sp.csc_matrix:
+def hessian(c: Contacts, law: Law, free=None, pp_mask=None, pw_mask=None,
+            geometric: bool = True) -> sp.csc_matrix:
     """Sparse Hessian d2E/dx2 (3F, 3F) over the ``free`` particles (bool (N,),
     all by default), dof 3 a + k of the a-th free particle.
 
     A contact with one end not free contributes its diagonal block to the free
     end (the other end is held fixed).  ``pp_mask`` / ``pw_mask`` select which
-    contacts count (all by default).
+    contacts count (all by default).  ``geometric=False``: the Gauss-Newton
+    part only (no prestress term), positive semi-definite.
     """
     n = c.n
     free = np.ones(n, dtype=bool) if free is None else np.asarray(free, dtype=bool)
     local = np.full(n, -1, dtype=np.int64)
     local[free] = np.arange(int(free.sum()))
     nf = int(free.sum())
-    K = pair_blocks(c, law)
+    K = pair_blocks(c, law, geometric)
     i, j = c.i, c.j
     if pp_mask is not None:
         K, i, j = K[pp_mask], i[pp_mask], j[pp_mask]

@@ -61,6 +61,7 @@ class MinimizeResult:
     factorizations: int = 0
     evaluations: int = 0
     backtracks: int = 0
+    psd_steps: int = 0
     extrapolations: int = 0
     max_shift: float = 0.0
     seconds: float = 0.0
@@ -102,8 +103,9 @@ def factorize(H, dofs, scale: float, shift0: float = 0.0, max_tries: int = 12,
     """Factor of H + diag(extra) + mu scale I, the smallest mu in {shift0, 1e-8, 1e-7 ...}
     that makes it positive definite (the last one tried if none does)."""
     mu = shift0
-    for _ in range(max_tries):
+    for tries in range(1, max_tries + 1):
         f = Factor(H, dofs, mu * scale, extra)
+        f.tries = tries
         if f.positive_definite:
             f.mu = mu
             return f
@@ -142,7 +144,8 @@ def _cap(p, max_step, block):
 def minimize(fun, hess, x0, residual, tol: float, max_iterations: int = 500, split=None,
              block: int = 3, max_step=None, weak_shift: float = 1e-3, factor: Factor | None = None, reuse: bool = True,
              reuse_rate: float = 0.1, max_failures: int = 3, fallback_iterations: int = 200,
-             extrapolate: bool = True, max_extrapolation: float = 3.0,
+             hess_psd=None, retry_true: int = 2, first_order_until=None,
+             first_order_iterations: int = 20000, x_scale=None, extrapolate: bool = True, max_extrapolation: float = 3.0,
              callback=None) -> MinimizeResult:
     """Minimise fun from x0 until residual(x, g) <= tol (see the module docstring)."""
     t0 = time.perf_counter()
@@ -153,9 +156,17 @@ def minimize(fun, hess, x0, residual, tol: float, max_iterations: int = 500, spl
     if not np.isfinite(E):
         res.message = "energy is not finite at the start"
         return res
+    if first_order_until is not None and res.residual > max(first_order_until, tol):
+        # far from the minimum (rearrangements after a load increment): cheap
+        # L-BFGS iterations first, Newton for the quadratic end game
+        _fallback(fun, residual, res, tol, first_order_iterations, x_ref=x,
+                  stop=max(first_order_until, tol), x_scale=x_scale)
+        x, E, g = res.x, res.energy, res.grad
     failures = 0
     mu = 0.0
     keep = factor            # a factorisation that may be reused
+    level = 0                # 0: the Hessian was positive definite last time
+    since_true = 0
     while res.residual > tol and res.iterations < max_iterations:
         res.iterations += 1
         if split is None:
@@ -168,11 +179,37 @@ def minimize(fun, hess, x0, residual, tol: float, max_iterations: int = 500, spl
             if keep is not None and reuse and keep.matches(solve):
                 fac = keep
             else:
-                H = hess(x, solve)
-                scale = float(np.mean(np.abs(H.diagonal()))) or 1.0
-                extra = _block_shifts(H, weak[solve], block, weak_shift) if weak.any() else None
-                fac = factorize(H, solve, scale, shift0=mu, extra=extra)
-                res.factorizations += 1
+                fac = None
+                try_true = hess_psd is None or level == 0 or since_true >= retry_true
+                if try_true:
+                    H = hess(x, solve)
+                    extra = _block_shifts(H, weak[solve], block, weak_shift) if weak.any() else None
+                    since_true = 0
+                    if hess_psd is None:
+                        scale = float(np.mean(np.abs(H.diagonal()))) or 1.0
+                        fac = factorize(H, solve, scale, shift0=mu, extra=extra)
+                        res.factorizations += fac.tries
+                    else:
+                        f = Factor(H, solve, 0.0, extra)
+                        f.mu, f.kind = 0.0, "hessian"
+                        res.factorizations += 1
+                        if f.positive_definite:
+                            fac = f
+                            level = 0
+                        else:
+                            level = max(level, 1)
+                else:
+                    since_true += 1
+                if fac is None:
+                    # indefinite Hessian: the caller's positive semi-definite
+                    # approximation (Gauss-Newton), shifted only if singular
+                    H = hess_psd(x, solve)
+                    extra = _block_shifts(H, weak[solve], block, weak_shift) if weak.any() else None
+                    scale = float(np.mean(np.abs(H.diagonal()))) or 1.0
+                    fac = factorize(H, solve, scale, shift0=mu, extra=extra)
+                    fac.kind = "psd"
+                    res.factorizations += fac.tries
+                    res.psd_steps += 1
                 res.max_shift = max(res.max_shift, fac.mu)
             p[solve] = -fac.solve(g[solve])
         else:
@@ -181,10 +218,14 @@ def minimize(fun, hess, x0, residual, tol: float, max_iterations: int = 500, spl
         if not np.isfinite(slope) or slope >= 0:
             # not a descent direction (indefinite reused factor, roundoff): refactor, shift up
             keep = None
-            mu = max(mu * 10.0, 1e-6)
+            if hess_psd is not None and (level == 0 or getattr(fac, "kind", "") == "hessian"):
+                level, since_true = 1, 0
+            else:
+                mu = max(mu * 10.0, 1e-6)
             failures += 1
             if failures >= max_failures:
-                _fallback(fun, residual, res, tol, fallback_iterations, x_ref=x)
+                _fallback(fun, residual, res, tol, fallback_iterations, x_ref=x,
+                          stop=first_order_until, x_scale=x_scale)
                 x, E, g = res.x, res.energy, res.grad
                 failures = 0
             continue
@@ -208,10 +249,14 @@ def minimize(fun, hess, x0, residual, tol: float, max_iterations: int = 500, spl
             res.backtracks += 1
         if not accepted:
             keep = None
-            mu = max(mu * 10.0, 1e-6)
+            if hess_psd is not None and (level == 0 or getattr(fac, "kind", "") == "hessian"):
+                level, since_true = 1, 0
+            else:
+                mu = max(mu * 10.0, 1e-6)
             failures += 1
             if failures >= max_failures:
-                _fallback(fun, residual, res, tol, fallback_iterations, x_ref=x)
+                _fallback(fun, residual, res, tol, fallback_iterations, x_ref=x,
+                          stop=first_order_until, x_scale=x_scale)
                 x, E, g = res.x, res.energy, res.grad
                 failures = 0
             continue
@@ -235,7 +280,8 @@ def minimize(fun, hess, x0, residual, tol: float, max_iterations: int = 500, spl
         res.x, res.energy, res.grad = x, E, g
         res.residual = residual(x, g)
         res.newton_iterations += 1
-        res.history.append((res.iterations, E, res.residual, alpha, fac.mu if fac is not None and hasattr(fac, "mu") else 0.0))
+        res.history.append((res.iterations, E, res.residual, alpha,
+                            getattr(fac, "mu", 0.0), getattr(fac, "kind", "")))
         if alpha >= 1.0:
             mu = mu / 10.0 if mu > 1e-8 else 0.0
         # keep the factor while it converges fast; otherwise refactor next time
@@ -253,24 +299,37 @@ def minimize(fun, hess, x0, residual, tol: float, max_iterations: int = 500, spl
     return res
 
 
-def _fallback(fun, residual, res: MinimizeResult, tol, iterations, x_ref):
-    """A burst of L-BFGS-B from res.x (in place on res)."""
+def _fallback(fun, residual, res: MinimizeResult, tol, iterations, x_ref, stop=None,
+              x_scale=None):
+    """A burst of L-BFGS-B from res.x (in place on res), at most ``iterations``
+    iterations, stopped early once the residual is below ``stop`` (default tol)."""
     from scipy.optimize import minimize as sp_minimize
 
-    scale = float(np.max(np.abs(x_ref))) or 1.0
-    best = {"x": res.x, "E": res.energy, "g": res.grad}
+    stop = tol if stop is None else stop
+    scale = float(x_scale) if x_scale else (float(np.max(np.abs(x_ref))) or 1.0)
+    e_scale = abs(res.energy) if res.energy else 1.0
+    best = {"x": res.x, "E": res.energy, "g": res.grad, "r": res.residual}
     count = [0]
+    x0 = res.x.copy()
 
     def f(z):
-        xx = z * scale
+        xx = x0 + z * scale
         E, g = fun(xx)
         count[0] += 1
-        if np.isfinite(E) and E < best["E"]:
-            best.update(x=xx, E=E, g=g)
-        return E, g * scale
+        if np.isfinite(E) and E <= best["E"]:
+            best.update(x=xx, E=E, g=g, r=None)
+        if not np.isfinite(E):
+            return np.inf, np.zeros_like(z)
+        return E / e_scale, g * (scale / e_scale)
 
-    sp_minimize(f, res.x / scale, jac=True, method="L-BFGS-B",
-                options={"maxiter": iterations, "ftol": 0.0, "gtol": 0.0, "maxcor": 30})
+    def cb(intermediate_result):
+        if best["r"] is None:
+            best["r"] = residual(best["x"], best["g"])
+        if best["r"] <= stop:
+            raise StopIteration
+
+    sp_minimize(f, np.zeros_like(x0), jac=True, method="L-BFGS-B", callback=cb,
+                options={"maxiter": iterations, "ftol": 0.0, "gtol": 0.0, "maxcor": 20})
     res.x, res.energy, res.grad = best["x"], best["E"], best["g"]
     res.residual = residual(res.x, res.grad)
     res.evaluations += count[0]

@@ -105,6 +105,12 @@ class System:
         free = np.asarray(dofs).reshape(self.n, 3).all(axis=1)
         return kernel.hessian(c, self.law, free=free)
 
+    def hess_psd(self, xf, dofs):
+        """The Gauss-Newton Hessian (no prestress terms): used where the Hessian is indefinite."""
+        c = self.contacts(xf)
+        free = np.asarray(dofs).reshape(self.n, 3).all(axis=1)
+        return kernel.hessian(c, self.law, free=free, geometric=False)
+
     def split(self, xf):
         c = self.contacts(xf)
         rat = self.rattlers(xf)
@@ -127,8 +133,10 @@ class System:
     def relax(self, x0, tol: float, max_iterations: int = 500, factor=None, **kw):
         """Minimise the energy from positions x0 (N, 3): a MinimizeResult (x flat)."""
         kw.setdefault("max_step", 0.25 * self.radius)
+        kw.setdefault("x_scale", self.radius)
         return minimize(self.fun, self.hess, np.asarray(x0, dtype=float).ravel(), self.residual,
                         tol, max_iterations=max_iterations, split=self.split, block=3,
+                        hess_psd=self.hess_psd,
                         factor=factor, **kw)
 
     # --- the exact tangent ---

@@ -1,0 +1,231 @@
+"""gma.pma driver: the run record of the tiny scene, probes against the Hessian
+tangent, resume after SIGKILL mid-probe, divergence, the unjammed start."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gma import geometry
+from gma.conventions import PROBE_SETS
+from gma.record import CONTACT_KEYS, PROBE_COLUMNS, STEP_COLUMNS, STEP_EXTRA_COLUMNS, read_record
+from gma.pma import driver, kernel
+from gma.pma.system import System
+
+REPO = Path(__file__).resolve().parent.parent
+# Probe C (central differences, h = 1e-4) against the exact Hessian tangent: the
+# difference is O(h^2) (measured 1e-6..1e-4) where no contact is made or broken
+# within +/- h; the issue's bound is 0.1 %.
+PROBE_VS_HESSIAN = 1e-3
+# Equal runs (resumed vs uninterrupted): the computation is deterministic, so
+# the agreement is to round-off; 1e-9 relative is the relaxation tolerance.
+RESUME_RTOL = 1e-9
+
+
+@pytest.fixture(scope="session")
+def tiny_packing_file(tiny_packing, tmp_path_factory):
+    path = tmp_path_factory.mktemp("pma_packing") / "packing.npz"
+    tiny_packing.save(path)
+    return path
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tiny_scene, tiny_packing_file, tmp_path_factory):
+    out = tmp_path_factory.mktemp("pma_tiny") / "pma"
+    lines = []
+    t0 = time.perf_counter()
+    driver.compact(tiny_scene, tiny_packing_file, out, log=lines.append)
+    return {"dir": out, "log": lines, "seconds": time.perf_counter() - t0}
+
+
+@pytest.mark.slow
+def test_record_is_complete_and_consistent(tiny_run, tiny_scene):
+    out = tiny_run["dir"]
+    assert (out / "complete").exists()
+    rec = read_record(out)
+    steps = rec.steps
+    path = tiny_scene.compaction_steps()
+    assert list(steps["step"]) == list(range(len(path)))
+    np.testing.assert_allclose(steps["eps33"], path)
+    for col in STEP_COLUMNS + STEP_EXTRA_COLUMNS:
+        assert col in steps.columns
+    assert steps["converged"].astype(bool).all()
+    assert (steps["residual"] <= tiny_scene.pma.tolerance).all()
+    np.testing.assert_allclose(steps["W"], steps["energy"] / steps["volume"], rtol=1e-14)
+    np.testing.assert_allclose(steps["energy"], steps["energy_pp"] + steps["energy_pw"], rtol=1e-14)
+    np.testing.assert_allclose(steps["rel_density"],
+                               tiny_scene.particles.rel_density / (1 - steps["eps33"]), rtol=1e-12)
+    probe_steps = tiny_scene.probe_steps()
+    assert list(steps["probe_point"].astype(bool)) == [k in probe_steps for k in steps["step"]]
+    # compaction: stress grows, compression positive
+    assert steps["sigma33"].iloc[-1] > 0 and steps["sigma33"].iloc[-1] > steps["sigma11"].iloc[-1]
+    # probes: 9 perturbations x 2 signs per probe point, the applied tensor increment
+    pr = rec.probes
+    assert list(pr.columns[:len(PROBE_COLUMNS)]) == list(PROBE_COLUMNS)
+    assert len(pr) == len(probe_steps) * 18
+    h = tiny_scene.probes.magnitude
+    units = dict(PROBE_SETS["paper9"])
+    for _, r in pr.iterrows():
+        want = h * r["sign"] * np.array(units[r["probe"]])
+        np.testing.assert_allclose(r[list(PROBE_COLUMNS[3:9])].to_numpy(float), want, atol=1e-20)
+    assert (pr["residual"] <= tiny_scene.pma.tolerance).all()
+    # contacts files: step 0 and the probe points, with the tangent at probe points
+    assert sorted(rec.contact_steps()) == sorted({0, *probe_steps})
+    for k in probe_steps:
+        z = rec.contacts(k)
+        for key in CONTACT_KEYS + ("positions", "radii", "wall_points", "wall_normals", "volume",
+                                   "eps33", "step", "C_hessian", "C_affine", "C_nonaffine"):
+            assert key in z
+        np.testing.assert_allclose(z["C_hessian"], z["C_affine"] - z["C_nonaffine"], rtol=1e-12,
+                                   atol=1e-6 * np.abs(z["C_affine"]).max())
+        st = geometry.contact_statistics(z["id1"], z["id2"], tiny_scene.particles.count)
+        row = steps[steps["step"] == k].iloc[0]
+        assert st["n_contacts"] == row["n_contacts"] and st["n_rattlers"] == row["n_rattlers"]
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["engine"] == "pma"
+    assert meta["effects"] == ["hertz_normal_contacts", "rigid_frictionless_walls"]
+    assert meta["engines_used"] == list(driver.ENGINES_USED)
+    assert meta["timings"]["total_s"] > 0
+    tan = driver.read_tangent(out / "tangent.csv")
+    assert [int(t["step"]) for t in tan] == probe_steps
+    assert all(c in tan[0] for c in driver.TANGENT_COLUMNS)
+    # progress lines name the step, eps33, the probe point and the time left
+    assert any("probe point 1/3" in line and "left ~" in line for line in tiny_run["log"])
+
+
+@pytest.mark.slow
+def test_probe_stiffness_matches_hessian_tangent(tiny_run, tiny_scene):
+    """C from the relaxed probes (gma.probes, central) equals C from the Hessian to 0.1 %
+    at every probe point where no probe made or broke a contact (the energy is smooth)."""
+    from gma.probes import stiffness_from_probes
+
+    rec = read_record(tiny_run["dir"])
+    tan = {int(t["step"]): t for t in driver.read_tangent(tiny_run["dir"] / "tangent.csv")}
+    smooth = 0
+    for k in tiny_scene.probe_steps():
+        rows = rec.probes[rec.probes["step"] == k]
+        st = rec.steps[rec.steps["step"] == k].iloc[0]
+        C = stiffness_from_probes(rows.to_dict("records"), st["energy"], st["volume"],
+                                  scheme="central").C
+        H = rec.contacts(k)["C_hessian"]
+        scale = np.abs(H).max()
+        for i, j in ((0, 0), (1, 1), (2, 2), (3, 3), (4, 4), (5, 5), (0, 1), (0, 2), (1, 2)):
+            assert tan[k][f"hess_C{i + 1}{j + 1}"] == pytest.approx(H[i, j], rel=1e-12)
+            if rows["contacts_changed"].max() == 0:
+                assert abs(C[i, j] - H[i, j]) <= PROBE_VS_HESSIAN * max(abs(H[i, j]), 0.05 * scale), \
+                    (k, i, j, C[i, j], H[i, j])
+            else:  # a contact onset within +/- h: agreement to the onset's kink
+                assert abs(C[i, j] - H[i, j]) <= 2e-2 * scale
+        smooth += rows["contacts_changed"].max() == 0
+        # the probes' odd part is the stress: (E+ - E-) / (2 h V) = sigma33 of the walls
+        h = tiny_scene.probes.magnitude
+        e = rows.set_index(["probe", "sign"])["energy"]
+        s33 = (e[("33", 1)] - e[("33", -1)]) / (2 * h * st["volume"])
+        assert s33 == pytest.approx(st["sigma33"], rel=1e-6)
+    assert smooth >= 1
+
+
+@pytest.mark.slow
+def test_resume_after_sigkill_mid_probe_equals_uninterrupted(tiny_run, tiny_scene,
+                                                            tiny_packing_file, tmp_path):
+    out = tmp_path / "pma"
+    cmd = [sys.executable, "-m", "gma.pma", "compact", str(REPO / "scenes" / "tiny.toml"),
+           "--packing", str(tiny_packing_file), "--out", str(out), "-v"]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            cwd=REPO, env=env)
+    second_point = tiny_scene.probe_steps()[1]
+    seen_commit = False
+    killed = False
+    for line in proc.stdout:
+        if line.startswith(f"step {second_point - 1}/"):
+            seen_commit = True
+        if seen_commit and "probe    22 +1" in line:   # mid-probe of the second point
+            proc.send_signal(signal.SIGKILL)
+            killed = True
+            break
+    proc.wait(timeout=120)
+    assert killed, "the run finished before it could be killed"
+    assert not (out / "complete").exists()
+    rec = read_record(out)
+    assert rec.steps["step"].max() == second_point - 1
+    # resume
+    res = subprocess.run(cmd[:-1], capture_output=True, text=True, cwd=REPO, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert "resuming" in res.stdout
+    assert (out / "complete").exists()
+    a, b = read_record(tiny_run["dir"]), read_record(out)
+    assert len(a.steps) == len(b.steps) and len(a.probes) == len(b.probes)
+    for col in ("energy", "sigma11", "sigma22", "sigma33", "n_contacts", "n_rattlers"):
+        np.testing.assert_allclose(b.steps[col], a.steps[col], rtol=RESUME_RTOL, atol=1e-30)
+    np.testing.assert_allclose(b.probes["energy"], a.probes["energy"], rtol=RESUME_RTOL)
+    ta = driver.read_tangent(tiny_run["dir"] / "tangent.csv")
+    tb = driver.read_tangent(out / "tangent.csv")
+    assert [t["step"] for t in ta] == [t["step"] for t in tb]
+    for x, y in zip(ta, tb):
+        assert y["hess_C33"] == pytest.approx(x["hess_C33"], rel=RESUME_RTOL)
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["timings"]["total_s"] > 0
+
+
+def test_divergence_stops_with_the_step_and_cause_and_keeps_the_record(
+        tiny_scene, tiny_packing_file, tmp_path, monkeypatch):
+    sc = tiny_scene.with_changes(loading={"final_eps33": 0.08, "probe_eps33": [0.08]})
+    monkeypatch.setattr(driver, "MAX_OVERLAP", 1e-4)
+    out = tmp_path / "pma"
+    with pytest.raises(driver.DivergenceError, match=r"step \d+ \(eps33 = 0\.\d+\): overlap"):
+        driver.compact(sc, tiny_packing_file, out, log=lambda s: None)
+    rec = read_record(out)
+    assert len(rec.steps) >= 1 and not (out / "complete").exists()
+
+
+def test_left_the_box_is_divergence():
+    R = 1e-3
+    A, c = np.diag([4 * R, 4 * R, 4 * R]), np.full(3, 2 * R)
+    pts, nrm = geometry.walls(A, c)
+    s = System(np.array([R]), kernel.Law.from_material(7e9, 0.3, R), pts, nrm, c)
+    with pytest.raises(driver.DivergenceError, match="particle 0 left the box through wall 5"):
+        driver.check_state(s, np.array([[2 * R, 2 * R, 4.1 * R]]), "step 3 (eps33 = 0.03)")
+    with pytest.raises(driver.DivergenceError, match="not finite"):
+        driver.check_state(s, np.array([[np.nan, 2 * R, 2 * R]]), "step 3")
+
+
+def test_cli_rejects_a_packing_of_another_scene(tmp_path, tiny_packing_file):
+    res = subprocess.run([sys.executable, "-m", "gma.pma", "compact", str(REPO / "scenes/small.toml"),
+                          "--packing", str(tiny_packing_file), "--out", str(tmp_path / "x")],
+                         capture_output=True, text=True, cwd=REPO, timeout=60)
+    assert res.returncode == 2 and "rebuild the packing" in res.stderr
+
+
+def test_flag_rearrangements_marks_an_energy_drop_only():
+    E0, h = 1.0, 1e-4
+    phi = np.array([0.0, 0.0, 2.0, 0, 0, 0])
+    K = np.diag([1e3, 1e3, 1e3, 1e2, 1e2, 1e2])
+
+    def row(name, sign, q):
+        de = np.zeros(6)
+        de[2] = sign * h
+        return {"probe": name, "sign": sign, **dict(zip(PROBE_COLUMNS[3:9], de)),
+                "energy": E0 + phi @ de + q, "flag": ""}
+
+    smooth = 0.5 * h * h * 1e3
+    rows = [row("33", 1, smooth * 1.01), row("33", -1, smooth * 0.99)]
+    driver.flag_rearrangements(rows, E0, phi, K)
+    assert [r["flag"] for r in rows] == ["", ""]
+    rows = [row("33", 1, smooth), row("33", -1, -smooth)]   # the -h side dropped
+    driver.flag_rearrangements(rows, E0, phi, K)
+    assert [r["flag"] for r in rows] == ["", "rearranged"]
+    # without the Hessian: the two sides of the pair are compared
+    rows = [row("33", 1, smooth), row("33", -1, 0.2 * smooth)]
+    driver.flag_rearrangements(rows, E0, phi, None)
+    assert [r["flag"] for r in rows] == ["", "rearranged"]
+    rows = [dict(row("33", 1, -smooth), flag="not_converged")]
+    driver.flag_rearrangements(rows, E0, phi, None)
+    assert rows[0]["flag"] == "not_converged;rearranged"
