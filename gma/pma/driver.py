@@ -68,7 +68,7 @@ ENGINE_VERSION = "gma.pma 1"
 EFFECTS = ("hertz_normal_contacts", "rigid_frictionless_walls")
 ENGINES_USED = kernel.ENGINE_NAMES + minimize.ENGINE_NAMES + ("hessian_tangent",)
 # Largest overlap (fraction of R) before the run is declared diverged (module docstring).
-MAX_OVERLAP = 0.5
+MAX_OVERLAP = 0.75
 # A probe's second-order energy change below the smooth prediction by more than
 # this fraction of it is a rearrangement (an energy drop).  Smooth changes differ
 # from the prediction by O(h / strain of the contacts) ~ 1 % at h = 1e-4.
@@ -252,8 +252,15 @@ def relax_probes(system: System, A, c, x_eq, step: int, scene, factor=None, prog
     return rows
 
 
+def energy_floor(law: kernel.Law, radius: float) -> float:
+    """Absolute energy resolution (J) of a relaxation: 1e-6 of the energy of a contact at
+    the force floor of gma.geometry.force_scale (overlap 1e-3 R).  Unjammed states have
+    energies far below it (pure noise), jammed ones far above."""
+    return 1e-6 * 0.4 * law.n_pp * (1e-3 * radius) ** 2.5
+
+
 def flag_rearrangements(rows, E0: float, phi_e, K=None, tol: float = REARRANGEMENT_TOL,
-                        noise: float = ENERGY_NOISE) -> list[dict]:
+                        noise: float = ENERGY_NOISE, floor_abs: float = 0.0) -> list[dict]:
     """Add 'rearranged' to the flag of rows whose energy dropped below the smooth branch.
 
     q = E - E0 - sign h phi_e . u is the second-order part of the energy change
@@ -261,7 +268,7 @@ def flag_rearrangements(rows, E0: float, phi_e, K=None, tol: float = REARRANGEME
     Hessian tangent) the smooth prediction is 1/2 de K de; without it the
     larger q of the +/- pair (a one-sided row without a partner: q < 0).
     """
-    floor = noise * abs(E0) + 1e-300
+    floor = noise * abs(E0) + floor_abs + 1e-300
     phi_e = np.asarray(phi_e, dtype=float)
 
     def q_of(r):
@@ -424,7 +431,8 @@ def compact(scene, packing_path, out_dir, resume: bool = True, verbose: bool = F
                 rows = relax_probes(system, A, c, x, k, scene, factor=r.factor,
                                     progress=log if verbose else None)
                 flag_rearrangements(rows, m["energy"], phi_e,
-                                    tangent_K(tan) if tan is not None else None)
+                                    tangent_K(tan) if tan is not None else None,
+                                    floor_abs=energy_floor(law, system.radius))
                 timings["probes_relax_s"] += time.perf_counter() - t0
                 for row in rows:
                     row.pop("q", None)

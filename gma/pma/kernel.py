@@ -98,6 +98,7 @@ class NeighbourList:
         self.skin = float(skin)
         self.reference = None
         self.pairs = np.zeros((0, 2), dtype=np.int64)
+        self.i0 = self.j0 = np.zeros(0, dtype=np.int64)
         self.builds = 0
 
     def get(self, positions: np.ndarray, radii: np.ndarray) -> np.ndarray:
@@ -110,6 +111,8 @@ class NeighbourList:
 
     def _build(self, positions, radii):
         self.pairs = candidate_pairs(positions, radii, self.skin)
+        self.i0 = np.ascontiguousarray(self.pairs[:, 0])
+        self.j0 = np.ascontiguousarray(self.pairs[:, 1])
         self.reference = np.array(positions, dtype=float, copy=True)
         self.builds += 1
         return self.pairs
@@ -139,6 +142,9 @@ class Contacts:
     dist: np.ndarray
     h: np.ndarray
     normal: np.ndarray
+    sg: np.ndarray | None = None        # sqrt(g), sqrt(h): cached by find_contacts
+    sh: np.ndarray | None = None
+    _forces: tuple | None = None
 
     @property
     def n_pp(self) -> int:
@@ -157,22 +163,41 @@ def wall_distances(positions, wall_points, wall_normals) -> np.ndarray:
 
 
 def find_contacts(positions, radii, pairs, wall_points, wall_normals) -> Contacts:
-    """Contacts with positive overlap among candidate ``pairs`` and with the walls."""
+    """Contacts with positive overlap among candidate ``pairs`` and with the walls.
+
+    ``pairs`` is an (M, 2) array or a tuple (i, j) of contiguous index arrays
+    (faster: NeighbourList.i0, .j0).
+    """
     x = np.asarray(positions, dtype=float)
     radii = np.asarray(radii, dtype=float)
-    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
-    l = x[pairs[:, 1]] - x[pairs[:, 0]]
-    d = np.sqrt(np.einsum("ij,ij->i", l, l))
-    g = radii[pairs[:, 0]] + radii[pairs[:, 1]] - d
-    m = g > 0
-    i, j, l, d, g = pairs[m, 0], pairs[m, 1], l[m], d[m], g[m]
+    if isinstance(pairs, tuple):
+        i0, j0 = pairs
+    else:
+        pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+        i0, j0 = np.ascontiguousarray(pairs[:, 0]), np.ascontiguousarray(pairs[:, 1])
+    l = x.take(j0, axis=0) - x.take(i0, axis=0)
+    d2 = np.einsum("ij,ij->i", l, l)
+    r0 = float(radii[0]) if len(radii) else 0.0
+    if len(radii) and np.all(radii == r0):
+        rs = 2.0 * r0
+        k = np.flatnonzero(d2 < rs * rs)
+        i, j, l = i0.take(k), j0.take(k), l.take(k, axis=0)
+        d = np.sqrt(d2.take(k))
+        g = rs - d
+    else:
+        d = np.sqrt(d2)
+        g = radii.take(i0) + radii.take(j0) - d
+        m = g > 0
+        i, j, l, d, g = i0[m], j0[m], l[m], d[m], g[m]
     u = l / d[:, None]
     dist = wall_distances(x, wall_points, wall_normals)
     hw = radii[:, None] - dist
     wp, ww = np.nonzero(hw > 0)
-    return Contacts(n=len(x), i=i, j=j, l=l, d=d, u=u, g=g, wp=wp, ww=ww,
-                    dist=dist[wp, ww], h=hw[wp, ww],
-                    normal=np.asarray(wall_normals, dtype=float)[ww])
+    c = Contacts(n=len(x), i=i, j=j, l=l, d=d, u=u, g=g, wp=wp, ww=ww,
+                 dist=dist[wp, ww], h=hw[wp, ww],
+                 normal=np.asarray(wall_normals, dtype=float)[ww])
+    c.sg, c.sh = np.sqrt(c.g), np.sqrt(c.h)
+    return c
 
 
 def _law(n, g):
@@ -181,26 +206,40 @@ def _law(n, g):
     return 0.4 * n * g * g * s, n * g * s, 1.5 * n * s
 
 
+def _roots(c: Contacts):
+    if getattr(c, "sg", None) is None:
+        c.sg, c.sh = np.sqrt(c.g), np.sqrt(c.h)
+    return c.sg, c.sh
+
+
 def energies(c: Contacts, law: Law) -> tuple[float, float]:
     """(sphere-sphere, sphere-wall) elastic energy, J."""
-    return (float(np.sum(0.4 * law.n_pp * c.g ** 2.5)),
-            float(np.sum(0.4 * law.n_pw * c.h ** 2.5)))
+    sg, sh = _roots(c)
+    return (0.4 * law.n_pp * float(np.dot(c.g * c.g, sg)),
+            0.4 * law.n_pw * float(np.dot(c.h * c.h, sh)))
 
 
 def contact_forces(c: Contacts, law: Law) -> tuple[np.ndarray, np.ndarray]:
     """Normal force magnitudes (N): (sphere-sphere (M,), sphere-wall (W,))."""
-    return law.n_pp * c.g ** 1.5, law.n_pw * c.h ** 1.5
+    if getattr(c, "_forces", None) is None:
+        sg, sh = _roots(c)
+        c._forces = (law.n_pp * c.g * sg, law.n_pw * c.h * sh)
+    return c._forces
+
+
+_AR3 = np.arange(3)
 
 
 def gradient(c: Contacts, law: Law) -> np.ndarray:
     """dE/dx (N, 3), N (minus the net force on each particle)."""
     f, fw = contact_forces(c, law)
-    out = np.zeros((c.n, 3))
     fu = f[:, None] * c.u            # force on j is +f u (pushes j away from i)
     fwn = fw[:, None] * c.normal     # force of the wall on the sphere is +fw n
+    out = np.empty((c.n, 3))
+    n = c.n
     for a in range(3):
-        out[:, a] = (np.bincount(c.i, fu[:, a], c.n) - np.bincount(c.j, fu[:, a], c.n)
-                     - np.bincount(c.wp, fwn[:, a], c.n))
+        out[:, a] = (np.bincount(c.i, fu[:, a], n) - np.bincount(c.j, fu[:, a], n)
+                     - np.bincount(c.wp, fwn[:, a], n))
     return out
 
 

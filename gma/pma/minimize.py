@@ -79,8 +79,13 @@ class Factor:
         A = H if shift == 0 else H + shift * sp.eye(H.shape[0], format="csc")
         if extra is not None and np.any(extra):
             A = A + sp.diags(extra, format="csc")
-        self.lu = spl.splu(sp.csc_matrix(A), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                           options=dict(SymmetricMode=True))
+        try:
+            self.lu = spl.splu(sp.csc_matrix(A), permc_spec="MMD_AT_PLUS_A",
+                               diag_pivot_thresh=0.0, options=dict(SymmetricMode=True))
+        except RuntimeError:        # exactly singular: a zero mode without a shift
+            self.lu = None
+            self.symmetric_pivots, self.negative, self.min_pivot_ratio = False, -1, 0.0
+            return
         piv = self.lu.U.diagonal()
         self.symmetric_pivots = bool(np.array_equal(self.lu.perm_r, self.lu.perm_c))
         self.negative = int(np.sum(piv < 0)) if self.symmetric_pivots else -1
@@ -92,6 +97,8 @@ class Factor:
         return self.negative == 0 and self.min_pivot_ratio > 1e-14
 
     def solve(self, b: np.ndarray) -> np.ndarray:
+        if self.lu is None:
+            raise np.linalg.LinAlgError("the matrix is exactly singular")
         return self.lu.solve(b)
 
     def matches(self, dofs) -> bool:
@@ -111,6 +118,9 @@ def factorize(H, dofs, scale: float, shift0: float = 0.0, max_tries: int = 12,
             return f
         mu = 1e-8 if mu == 0 else mu * 10.0
     f.mu = mu
+    if f.lu is None:
+        f = Factor(H, dofs, mu * scale + 1.0 * scale, extra)
+        f.mu, f.tries = mu + 1.0, max_tries + 1
     return f
 
 

@@ -19,6 +19,8 @@ from gma.pma.minimize import Factor, factorize, minimize
 
 # Voigt weights: e_k are tensor components, so d2E/de_k de_l = w_k w_l C_kl V
 # with C the tensor-component Voigt matrix (C44 = C2323).
+# Relative Tikhonov shift of a singular network Hessian in the tangent.
+TANGENT_SHIFT = 1e-10
 VOIGT_WEIGHTS = np.array([1.0, 1.0, 1.0, 2.0, 2.0, 2.0])
 
 
@@ -79,8 +81,9 @@ class System:
         x = np.asarray(x, dtype=float).reshape(self.n, 3)
         if self._cache_x is not None and np.array_equal(x, self._cache_x):
             return self._cache_c
-        pairs = self.nlist.get(x, self.radii)
-        c = kernel.find_contacts(x, self.radii, pairs, self.wall_points, self.wall_normals)
+        self.nlist.get(x, self.radii)
+        c = kernel.find_contacts(x, self.radii, (self.nlist.i0, self.nlist.j0),
+                                 self.wall_points, self.wall_normals)
         self._cache_x = x.copy()
         self._cache_c = c
         self._cache_rat = None
@@ -159,6 +162,14 @@ class System:
         Xi = sd.xi[net].reshape(-1, 6)
         fac = Factor(H, np.repeat(net, 3), 0.0)
         fac.mu = 0.0
+        if fac.lu is None:
+            # floppy modes left in the network: a tiny Tikhonov shift (their
+            # strain coupling vanishes at an equilibrium, so the shift only
+            # makes the solve defined)
+            flags.append("singular")
+            scale = float(np.mean(np.abs(H.diagonal()))) or 1.0
+            fac = Factor(H, np.repeat(net, 3), TANGENT_SHIFT * scale)
+            fac.mu = TANGENT_SHIFT
         if fac.negative != 0:
             flags.append("hessian_not_positive_definite")
         if fac.min_pivot_ratio < 1e-12:

@@ -1,0 +1,154 @@
+"""Speed of the in-house engine (gma.pma): figures printed, never asserted.
+
+    .venv/bin/python benchmarks/bench_pma.py [--scenes tiny,small,paper] [--eps 0.10]
+        [--increment 0.005] [--csv out.csv] [--full]
+
+For each scene: the packing (runs/<scene>/packing.npz if present, else built
+with gma.packing.packing_for_scene), compaction to eps33 = --eps with the
+driver's relaxation (Newton iterations and seconds per increment), then at
+that state: kernel evaluations per second (energy + gradient), Hessian
+assembly and sparse LU factorisation times, one Hessian tangent, and the
+relaxation of each probe of the scene's set at +h (seconds per probe).
+``--full`` also runs the whole study (python -m gma.pma compact) into a
+temporary directory and reports its wall time.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+from gma import geometry, scene as scene_mod  # noqa: E402
+from gma.conventions import PROBE_SETS, strain_tensor  # noqa: E402
+from gma.packing import load_packing, packing_for_scene  # noqa: E402
+from gma.pma import driver, kernel  # noqa: E402
+from gma.pma.minimize import Factor  # noqa: E402
+from gma.pma.system import System  # noqa: E402
+
+
+def packing(sc):
+    p = REPO / "runs" / sc.name / "packing.npz"
+    if p.exists():
+        pk = load_packing(p)
+        if len(pk.radii) == sc.particles.count:
+            return pk, 0.0
+    t = time.perf_counter()
+    pk = packing_for_scene(sc)
+    return pk, time.perf_counter() - t
+
+
+def bench(name: str, eps_target: float, increment: float | None, full: bool) -> dict:
+    sc = scene_mod.load(REPO / "scenes" / f"{name}.toml")
+    pk, t_pack = packing(sc)
+    law = kernel.Law.from_scene(sc)
+    inc = increment or sc.loading.increment
+    path = [round(i * inc, 12) for i in range(int(round(eps_target / inc)) + 1)]
+    x = pk.positions.copy()
+    A_prev, c_prev, pts, nrm = driver._die(sc.box0, 0.0)
+    s = System(pk.radii, law, pts, nrm, c_prev)
+    its, secs, fo = [], [], []
+    for e in path[1:]:
+        A, c, pts, nrm = driver._die(sc.box0, e)
+        x = driver._premap(A_prev, c_prev, x, A, c)
+        s.set_walls(pts, nrm, c)
+        t = time.perf_counter()
+        r = s.relax(x, sc.pma.tolerance, sc.pma.max_iterations,
+                    first_order_until=driver.FIRST_ORDER_UNTIL)
+        secs.append(time.perf_counter() - t)
+        its.append(r.newton_iterations)
+        fo.append(r.fallback_iterations)
+        x = r.x.reshape(-1, 3)
+        A_prev, c_prev = A, c
+        print(f"  {name}: eps33 {e:.3f}: {r.newton_iterations} Newton it, {r.fallback_iterations} "
+              f"L-BFGS evaluations, {secs[-1]:.2f} s, residual {r.residual:.1e}", flush=True)
+    A, c = A_prev, c_prev
+    V = geometry.volume(A)
+    xf = x.ravel()
+    cc = s.contacts(x)
+    # kernel evaluations per second (energy + gradient at a fresh position each time)
+    n_eval = 20
+    t = time.perf_counter()
+    for k in range(n_eval):
+        s.fun(xf + (k + 1) * 1e-15 * s.radius)
+    evals = n_eval / (time.perf_counter() - t)
+    net = ~kernel.rattlers(cc)          # the load-bearing network (as the tangent)
+    ppm, pwm = kernel.network_masks(cc, ~net)
+    t = time.perf_counter()
+    H = kernel.hessian(cc, law, free=net, pp_mask=ppm, pw_mask=pwm)
+    t_hess = time.perf_counter() - t
+    t = time.perf_counter()
+    f = Factor(H, np.repeat(net, 3), 0.0)
+    t_lu = time.perf_counter() - t
+    t = time.perf_counter()
+    tan = s.tangent(x, V, sc.probes.shear_mode)
+    t_tan = time.perf_counter() - t
+    # probes at +h, Newton from the affine map, the equilibrium factor reused
+    r0 = s.relax(x, sc.pma.tolerance, sc.pma.max_iterations)
+    probe_t, probe_it = [], []
+    for pname, unit in PROBE_SETS[sc.probes.set]:
+        de = [sc.probes.magnitude * u for u in unit]
+        A2, c2, x2 = geometry.deform(A, c, x, strain_tensor(de), sc.probes.shear_mode)
+        p2, n2 = geometry.walls(A2, c2)
+        s.set_walls(p2, n2, c2)
+        t = time.perf_counter()
+        r = s.relax(x2, sc.pma.tolerance, sc.pma.max_iterations, factor=r0.factor)
+        probe_t.append(time.perf_counter() - t)
+        probe_it.append(r.iterations)
+        A_, c_, p_, n_ = driver._die(sc.box0, path[-1])
+        s.set_walls(p_, n_, c_)
+    out = {
+        "scene": name, "particles": len(pk.radii), "packing_s": t_pack, "eps33": path[-1],
+        "increments": len(path) - 1, "contacts_pp": cc.n_pp, "contacts_pw": cc.n_pw,
+        "dofs": xf.size, "hessian_nnz": H.nnz,
+        "kernel_evals_per_s": evals, "hessian_assembly_s": t_hess, "lu_factor_s": t_lu,
+        "lu_nnz": f.lu.L.nnz + f.lu.U.nnz,
+        "newton_it_per_increment": float(np.mean(its)), "lbfgs_evals_per_increment": float(np.mean(fo)),
+        "s_per_increment": float(np.mean(secs)), "s_per_increment_max": float(np.max(secs)),
+        "tangent_s": t_tan, "probe_relax_s": float(np.mean(probe_t)),
+        "probe_relax_s_max": float(np.max(probe_t)), "probe_newton_it": float(np.mean(probe_it)),
+        "C33_hessian_Pa": float(tan.hessian[2, 2]),
+    }
+    if full:
+        with tempfile.TemporaryDirectory() as tmp:
+            ppath = Path(tmp) / "packing.npz"
+            pk.save(ppath)
+            t = time.perf_counter()
+            driver.compact(sc, ppath, Path(tmp) / "pma", log=lambda line: None)
+            out["full_study_s"] = time.perf_counter() - t
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenes", default="tiny,small,paper")
+    ap.add_argument("--eps", type=float, default=0.10, help="eps33 of the measured state")
+    ap.add_argument("--increment", type=float, default=None, help="default: the scene's")
+    ap.add_argument("--csv", default=None)
+    ap.add_argument("--full", action="store_true", help="also time the whole study")
+    args = ap.parse_args(argv)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    rows = []
+    for name in args.scenes.split(","):
+        r = bench(name, args.eps, args.increment, args.full)
+        rows.append(r)
+        print(f"{name}: " + ", ".join(f"{k} = {v:.4g}" if isinstance(v, float) else f"{k} = {v}"
+                                      for k, v in r.items()), flush=True)
+    if args.csv:
+        with open(args.csv, "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=sorted({k for r in rows for k in r}))
+            w.writeheader()
+            w.writerows(rows)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,173 @@
+"""gma.pma.minimize and the hard cases of the engine: contact onset, rattlers,
+an unjammed state, huge overlaps near relative density 0.99."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from gma import geometry, hertz
+from gma.conventions import strain_tensor
+from gma.pma import driver, kernel
+from gma.pma.minimize import minimize
+from gma.pma.system import System
+
+E_, NU, R = 7e9, 0.3, 250e-6
+LAW = kernel.Law.from_material(E_, NU, R)
+TOL = 1e-9
+
+
+def _box_system(lx, ly, lz, radii):
+    A, c = np.diag([lx, ly, lz]), np.array([lx, ly, lz]) / 2
+    pts, nrm = geometry.walls(A, c)
+    return A, c, System(np.asarray(radii, float), LAW, pts, nrm, c)
+
+
+def test_minimize_knows_no_physics_quadratic_and_nonconvex():
+    """A separable quartic-with-negative-curvature start: Newton with the
+    Levenberg shift lands on the minimum; the result object reports it."""
+    target = np.linspace(-1, 1, 30)
+
+    def fun(x):
+        d = x - target
+        return float(np.sum(d ** 4 - 0.5 * d ** 2)), 4 * d ** 3 - d
+
+    def hess(x, dofs):
+        d = (x - target)[dofs]
+        return sp.diags(12 * d ** 2 - 1.0, format="csc")
+
+    res = minimize(fun, hess, target + 0.05, lambda x, g: float(np.abs(g).max()), 1e-12, block=1)
+    assert res.converged and res.residual <= 1e-12
+    np.testing.assert_allclose(np.abs(res.x - target), 0.5, rtol=1e-9)   # minima at |d| = 1/2
+    assert res.max_shift > 0        # the start was in the negative curvature region
+    assert res.iterations < 50
+
+
+def test_contact_onset_two_spheres_between_walls_exact():
+    """Two spheres start apart, each pressed by its wall only: they must come
+    into contact (Hertz onset, stiffness 0 at first touch).  Equilibrium: the
+    three overlaps are equal, g = (4R - L)/3, force n_H g^1.5 on the walls."""
+    L = 4 * R - 3e-6
+    A, c, s = _box_system(L, 4 * R, 4 * R, [R, R])
+    x0 = np.array([[R - 2.5e-6, 2 * R, 2 * R], [L - R + 2.5e-6, 2 * R, 2 * R]])
+    assert s.contacts(x0).n_pp == 0
+    r = s.relax(x0, TOL)
+    assert r.converged, r.message
+    x = r.x.reshape(-1, 3)
+    c_ = s.contacts(x)
+    g = (4 * R - L) / 3
+    n_h = hertz.hertz_constant(E_, NU, R)
+    assert c_.n_pp == 1 and c_.n_pw == 2
+    np.testing.assert_allclose(c_.g, g, rtol=1e-6)
+    np.testing.assert_allclose(c_.h, g, rtol=1e-6)
+    wf = kernel.wall_forces(c_, LAW)
+    assert wf[1, 0] == pytest.approx(n_h * g ** 1.5, rel=1e-6)
+    assert r.energy == pytest.approx(3 * 0.4 * n_h * g ** 2.5, rel=1e-6)
+
+
+def test_a_single_contact_rattler_is_pushed_off_and_reported():
+    A, c, s = _box_system(6 * R, 6 * R, 6 * R, [R])
+    x0 = np.array([[R - 1e-5, 3 * R, 3 * R]])      # pressed into wall x-
+    r = s.relax(x0, TOL)
+    assert r.converged
+    assert r.energy <= 1e-20
+    assert s.rattlers(r.x).all()
+    t = s.tangent(r.x.reshape(-1, 3), geometry.volume(A))
+    assert t.flags == ["unjammed"] and not t.hessian.any()
+
+
+def _jammed_tiny(tiny_scene, tiny_packing, eps=0.30, inc=0.03):
+    law = kernel.Law.from_scene(tiny_scene)
+    x = tiny_packing.positions.copy()
+    Ap, cp, pts, nrm = driver._die(tiny_scene.box0, 0.0)
+    s = System(tiny_packing.radii, law, pts, nrm, cp)
+    for e in np.arange(inc, eps + 1e-9, inc):
+        A, c, pts, nrm = driver._die(tiny_scene.box0, e)
+        x = driver._premap(Ap, cp, x, A, c)
+        s.set_walls(pts, nrm, c)
+        r = s.relax(x, TOL, first_order_until=driver.FIRST_ORDER_UNTIL)
+        assert r.converged, (e, r.message)
+        x = r.x.reshape(-1, 3)
+        Ap, cp = A, c
+    return s, x, A, c
+
+
+@pytest.mark.slow
+def test_rattlers_are_excluded_from_the_tangent(tiny_scene, tiny_packing):
+    """A small sphere added in the largest void is a rattler: the relaxation
+    converges with it, it is reported, and the tangent is that of the packing
+    without it."""
+    s, x, A, c = _jammed_tiny(tiny_scene, tiny_packing)
+    V = geometry.volume(A)
+    C0 = s.tangent(x, V).hessian
+    # largest void: the sample point furthest from every centre and wall
+    rng = np.random.default_rng(0)
+    lo, hi = np.zeros(3), np.diag(A)
+    pts = rng.uniform(lo + 0.1 * R, hi - 0.1 * R, size=(20000, 3))
+    from scipy.spatial import cKDTree
+    d, _ = cKDTree(x).query(pts)
+    free = np.minimum(d - R, np.min(np.minimum(pts - lo, hi - pts), axis=1))
+    p = pts[np.argmax(free)]
+    r_small = 1.02 * float(free.max())       # touches something: a rattler in contact
+    radii = np.append(s.radii, r_small)
+    s2 = System(radii, s.law, s.wall_points, s.wall_normals, s.centre)
+    x2 = np.vstack([x, p])
+    res = s2.relax(x2, TOL)
+    assert res.converged, res.message
+    xr = res.x.reshape(-1, 3)
+    rat = s2.rattlers(xr)
+    assert rat[-1]
+    t = s2.tangent(xr, V)
+    assert t.n_rattlers == int(rat.sum()) and t.n_network == len(radii) - int(rat.sum())
+    np.testing.assert_allclose(t.hessian, C0, rtol=0, atol=1e-6 * np.abs(C0).max())
+
+
+def test_unjammed_state_gives_zero_stiffness_cleanly(tiny_scene, tiny_packing):
+    """Below jamming (a slight compaction of the loose packing): some contacts,
+    no load-bearing network: C = 0 with the 'unjammed' flag, no singular solve."""
+    law = kernel.Law.from_scene(tiny_scene)
+    Ap, cp, _, _ = driver._die(tiny_scene.box0, 0.0)
+    A, c, pts, nrm = driver._die(tiny_scene.box0, 0.02)
+    x = driver._premap(Ap, cp, tiny_packing.positions, A, c)
+    s = System(tiny_packing.radii, law, pts, nrm, c)
+    r = s.relax(x, TOL, first_order_until=driver.FIRST_ORDER_UNTIL)
+    assert r.converged
+    xr = r.x.reshape(-1, 3)
+    assert s.rattlers(xr).all()
+    t = s.tangent(xr, geometry.volume(A))
+    assert t.flags == ["unjammed"] and t.n_network == 0
+    assert not t.hessian.any() and not t.affine.any()
+    # the probes of an unjammed state cost nothing and flag nothing
+    sc = tiny_scene.with_changes(probes={"set": "normal6"})
+    rows = driver.relax_probes(s, A, c, xr, 2, sc)
+    driver.flag_rearrangements(rows, r.energy, np.zeros(6), None,
+                               floor_abs=driver.energy_floor(law, R))
+    assert all(row["flag"] == "" for row in rows), [(r["probe"], r["sign"], r["flag"], r["energy"], r["q"]) for r in rows]
+
+
+@pytest.mark.slow
+def test_huge_overlaps_near_relative_density_099(tiny_scene, tiny_packing):
+    """Compaction of tiny to relative density 0.99 (eps33 = 0.475): every
+    increment converges, the overlaps are large but below the divergence
+    limit, and the exact tangent still matches a central difference."""
+    eps = 1 - tiny_scene.particles.rel_density / 0.99
+    s, x, A, c = _jammed_tiny(tiny_scene, tiny_packing, eps=eps, inc=eps / 12)
+    cc = s.contacts(x)
+    gmax = max(cc.g.max(), cc.h.max()) / R
+    assert 0.2 < gmax < driver.MAX_OVERLAP
+    driver.check_state(s, x, "final")
+    V = geometry.volume(A)
+    t = s.tangent(x, V)
+    assert "hessian_not_positive_definite" not in t.flags
+    assert np.all(np.linalg.eigvalsh(t.hessian[:3, :3]) > 0)
+    h = 1e-5
+    E = []
+    for sign in (1, -1):
+        A2, c2, x2 = geometry.deform(A, c, x, strain_tensor([0, 0, sign * h, 0, 0, 0]), "tilt")
+        p2, n2 = geometry.walls(A2, c2)
+        s.set_walls(p2, n2, c2)
+        E.append(s.relax(x2, TOL).energy)
+    A0, c0, p0, n0 = driver._die(tiny_scene.box0, 0.0)
+    E0 = sum(kernel.energies(cc, s.law))
+    C33 = (E[0] + E[1] - 2 * E0) / (h * h * V)
+    assert C33 == pytest.approx(t.hessian[2, 2], rel=1e-3)
