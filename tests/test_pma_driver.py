@@ -128,7 +128,7 @@ def test_probe_stiffness_matches_hessian_tangent(tiny_run, tiny_scene):
         h = tiny_scene.probes.magnitude
         e = rows.set_index(["probe", "sign"])["energy"]
         s33 = (e[("33", 1)] - e[("33", -1)]) / (2 * h * st["volume"])
-        assert s33 == pytest.approx(st["sigma33"], rel=1e-6)
+        assert s33 == pytest.approx(st["sigma33"], rel=1e-5)   # O(h^2): 1e-6 measured
     assert smooth >= 1
 
 
@@ -219,9 +219,9 @@ def test_flag_rearrangements_marks_an_energy_drop_only():
     rows = [row("33", 1, smooth * 1.01), row("33", -1, smooth * 0.99)]
     driver.flag_rearrangements(rows, E0, phi, K)
     assert [r["flag"] for r in rows] == ["", ""]
-    rows = [row("33", 1, smooth), row("33", -1, -smooth)]   # the -h side dropped
+    rows = [row("33", 1, smooth * 1.3), row("33", -1, -smooth)]   # the -h side dropped
     driver.flag_rearrangements(rows, E0, phi, K)
-    assert [r["flag"] for r in rows] == ["", "rearranged"]
+    assert [r["flag"] for r in rows] == ["nonsmooth", "rearranged"]
     # without the Hessian: the two sides of the pair are compared
     rows = [row("33", 1, smooth), row("33", -1, 0.2 * smooth)]
     driver.flag_rearrangements(rows, E0, phi, None)
@@ -229,3 +229,44 @@ def test_flag_rearrangements_marks_an_energy_drop_only():
     rows = [dict(row("33", 1, -smooth), flag="not_converged")]
     driver.flag_rearrangements(rows, E0, phi, None)
     assert rows[0]["flag"] == "not_converged;rearranged"
+
+
+@pytest.mark.slow
+def test_a_probe_that_triggers_a_rearrangement_is_flagged(tiny_run, tiny_scene):
+    """Just past jamming a probe of h = 1e-3 makes the packing snap into another
+    minimum: its energy falls below the tangent plane (q < 0, impossible on the
+    smooth branch, whose K is positive definite there).  Each such probe is
+    flagged 'rearranged'; gma.probes reports the flag instead of averaging it in."""
+    from gma.probes import stiffness_from_probes
+
+    law = kernel.Law.from_scene(tiny_scene)
+    sc = tiny_scene.with_changes(probes={"magnitude": 1e-3})
+    found = []
+    for k in range(6, 16):
+        x = driver.load_checkpoint(tiny_run["dir"] / "state" / f"step_{k:04d}.npz")
+        A, c, pts, nrm = driver._die(sc.box0, sc.compaction_steps()[k])
+        s = System(tiny_scene_radii(tiny_scene), law, pts, nrm, c)
+        V = geometry.volume(A)
+        cc = s.contacts(x)
+        E0 = sum(kernel.energies(cc, law))
+        t = s.tangent(x, V)
+        phi = kernel.strain_derivatives(cc, law, x, c, pts, nrm).phi_e
+        rows = driver.relax_probes(s, A, c, x, k, sc)
+        driver.flag_rearrangements(rows, E0, phi, driver.tangent_K(t),
+                                   floor_abs=driver.energy_floor(law, s.radius))
+        drops = [r for r in rows if r["q"] < -driver.ENERGY_NOISE * E0]
+        for r in drops:
+            assert "rearranged" in r["flag"]
+            assert r["contacts_changed"] > 0
+        if drops:
+            found.append(k)
+            res = stiffness_from_probes(rows, E0, V, scheme="central")
+            assert any(f == "probe:rearranged" or f.startswith("probe:") and "rearranged" in f
+                       for f in res.flags)
+        if len(found) >= 1:
+            break
+    assert found, "no probe of h = 1e-3 rearranged the tiny packing near jamming"
+
+
+def tiny_scene_radii(sc):
+    return np.full(sc.particles.count, sc.particles.radius)

@@ -21,22 +21,22 @@ Probe points (``scene.pma.probes``): 'relax' relaxes each perturbation of the
 scene's probe set (``scene.probes``: set, magnitude h, scheme, shear mode)
 from the equilibrium, like YADE; 'hessian' computes the exact tangent
 ``C = (Phi_ee - Xi^T H^-1 Xi) / V`` (gma.pma.system.Tangent); 'both' does
-both.  A relaxed probe whose second-order energy change falls below the
+both.  A relaxed probe whose second-order energy change drops below the
 smooth prediction (the Hessian tangent if computed, else the other side of
-the central pair) by more than REARRANGEMENT_TOL is flagged ``rearranged``
-in the ``flag`` column (an energy drop: the probe moved the packing into
-another minimum); a relaxation that stops unconverged is flagged
+the central pair) is flagged ``rearranged`` in the ``flag`` column, one off
+the Hessian prediction by more than REARRANGEMENT_TOL ``nonsmooth``
+(flag_rearrangements); a relaxation that stops unconverged is flagged
 ``not_converged``.
 
 Divergence (the run stops with DivergenceError naming the step and cause,
 the record of the completed steps intact): a non-finite energy or
 position, a particle centre outside the box, or an overlap above
-MAX_OVERLAP R.  Why 0.5 R: the Hertz law is a small-strain law, and at the
-end of the paper's path (relative density 0.99) the largest overlaps are
-about 0.3 R (measured on the small scene); 0.5 R means two centres 1.5 R
-apart, where a sphere's neighbours start to meet inside it -- the energy
-then describes nothing physical, and an overlap growing there means the
-minimiser is running away.
+MAX_OVERLAP R.  Why 0.75 R: the Hertz law is a small-strain law used far
+beyond its range at the end of the paper's path; at relative density 0.99
+the largest overlap measured is 0.51 R (tiny scene, a sphere against a
+wall; sphere pairs stay below that), so the limit must lie above it, and an
+overlap of 0.75 R (centres 1.25 R apart, a wall 0.25 R from a centre) is
+reached on this path only by a runaway relaxation, not by a physical state.
 
 Resume: re-running on an existing record continues after its last complete
 step from that step's checkpoint (RecordWriter(resume=True) drops probe rows
@@ -69,10 +69,14 @@ EFFECTS = ("hertz_normal_contacts", "rigid_frictionless_walls")
 ENGINES_USED = kernel.ENGINE_NAMES + minimize.ENGINE_NAMES + ("hessian_tangent",)
 # Largest overlap (fraction of R) before the run is declared diverged (module docstring).
 MAX_OVERLAP = 0.75
-# A probe's second-order energy change below the smooth prediction by more than
-# this fraction of it is a rearrangement (an energy drop).  Smooth changes differ
-# from the prediction by O(h / strain of the contacts) ~ 1 % at h = 1e-4.
+# A probe's second-order energy change q off the Hessian prediction by more than
+# this fraction is flagged 'nonsmooth' (smooth changes differ by O(h / strain of
+# the contacts), 1e-5..1e-2 measured at h = 1e-4, more where a contact opens or
+# closes within +/- h) ...
 REARRANGEMENT_TOL = 0.1
+# ... and below (1 - DROP_TOL) of the prediction, or below zero, 'rearranged'
+# (an energy drop: the probe took the packing into another minimum).
+DROP_TOL = 0.5
 # Compaction increments: L-BFGS until the residual is below this, then Newton
 # (measured on the small scene: 10-30x faster than Newton alone, whose
 # factorisations are wasted on the long rearrangement paths after an increment).
@@ -260,38 +264,44 @@ def energy_floor(law: kernel.Law, radius: float) -> float:
 
 
 def flag_rearrangements(rows, E0: float, phi_e, K=None, tol: float = REARRANGEMENT_TOL,
-                        noise: float = ENERGY_NOISE, floor_abs: float = 0.0) -> list[dict]:
-    """Add 'rearranged' to the flag of rows whose energy dropped below the smooth branch.
+                        drop: float = DROP_TOL, noise: float = ENERGY_NOISE,
+                        floor_abs: float = 0.0) -> list[dict]:
+    """Flag probe rows whose energy left the smooth branch.
 
-    q = E - E0 - sign h phi_e . u is the second-order part of the energy change
-    (phi_e = dE/de at the equilibrium, J).  With K (6, 6) J (= d2E/de2, the
-    Hessian tangent) the smooth prediction is 1/2 de K de; without it the
-    larger q of the +/- pair (a one-sided row without a partner: q < 0).
+    q = E - E0 - phi_e . de is the second-order part of the energy change
+    (phi_e = dE/de at the equilibrium, J; de the tensor increment).  The
+    smooth prediction ``ref`` is 1/2 de K de with K (6, 6) J the Hessian
+    tangent d2E/de2, or, without K, the larger q of the +/- pair.
+
+    'rearranged'  q < 0 (the energy fell below the tangent plane) or
+                  q < (1 - drop) ref: an energy drop, the probe moved the
+                  packing into another minimum;
+    'nonsmooth'   otherwise |q - ref| > tol |ref| (only with K): contacts
+                  made or broken within the probe bend the energy.
+    Both with an absolute floor noise |E0| + floor_abs.
     """
     floor = noise * abs(E0) + floor_abs + 1e-300
     phi_e = np.asarray(phi_e, dtype=float)
-
-    def q_of(r):
-        de = np.array([float(r[k]) for k in STRAIN_COLUMNS])
-        de_k = de  # tensor components, the e_k of the kernel
-        return float(r["energy"]) - E0 - float(phi_e @ de_k), de_k
-
-    qs = [q_of(r) for r in rows]
+    des = [np.array([float(r[k]) for k in STRAIN_COLUMNS]) for r in rows]
+    qs = [float(r["energy"]) - E0 - float(phi_e @ de) for r, de in zip(rows, des)]
     by_name: dict[str, list[int]] = {}
     for k, r in enumerate(rows):
         by_name.setdefault(r["probe"], []).append(k)
     for k, r in enumerate(rows):
-        q, de = qs[k]
+        q, de = qs[k], des[k]
         if K is not None:
             ref = 0.5 * float(de @ K @ de)
         else:
-            mates = [qs[m][0] for m in by_name[r["probe"]] if m != k]
-            ref = max(mates) if mates else 0.0
-            ref = max(ref, q)
-        if q < ref - tol * abs(ref) - floor:
+            ref = max([qs[m] for m in by_name[r["probe"]]])
+        new = None
+        if q < -floor or q < (1 - drop) * ref - floor:
+            new = "rearranged"
+        elif K is not None and abs(q - ref) > tol * abs(ref) + floor:
+            new = "nonsmooth"
+        if new:
             flags = [f for f in str(r.get("flag", "")).split(";") if f]
-            if "rearranged" not in flags:
-                flags.append("rearranged")
+            if new not in flags:
+                flags.append(new)
             r["flag"] = ";".join(flags)
         r["q"] = q
     return rows
