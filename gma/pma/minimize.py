@@ -176,6 +176,7 @@ def minimize(fun, hess, x0, residual, tol: float, max_iterations: int = 500, spl
     mu = 0.0
     keep = factor            # a factorisation that may be reused
     level = 0                # 0: the Hessian was positive definite last time
+    short = 0                # consecutive damped steps
     since_true = 0
     while res.residual > tol and res.iterations < max_iterations:
         res.iterations += 1
@@ -298,6 +299,15 @@ def minimize(fun, hess, x0, residual, tol: float, max_iterations: int = 500, spl
         if fac is not None and reuse and alpha >= 1.0 and res.residual < reuse_rate * r_old:
             keep = fac
         else:
+            keep = None
+        # damped Newton crawling (contacts closing along the step, the jamming
+        # transition): back to cheap L-BFGS iterations for two decades of residual
+        short = short + 1 if alpha < 0.25 else 0
+        if first_order_until is not None and short >= 3 and res.residual > tol:
+            short = 0
+            _fallback(fun, residual, res, tol, first_order_iterations, x_ref=x,
+                      stop=max(tol, 1e-2 * res.residual), x_scale=x_scale)
+            x, E, g = res.x, res.energy, res.grad
             keep = None
         if callback is not None:
             callback(res)

@@ -48,6 +48,7 @@ class Tangent:
     flags: list = field(default_factory=list)
     seconds: float = 0.0
     factor: object = None
+    response: np.ndarray | None = None   # dy/de (N, 3, 6) m: the relaxed non-affine motion
 
 
 class System:
@@ -175,12 +176,14 @@ class System:
         if fac.min_pivot_ratio < 1e-12:
             flags.append("near_singular")
         Z = fac.solve(Xi)
+        response = np.zeros((self.n, 3, 6))
+        response[net] = -Z.reshape(-1, 3, 6)
         Kna = Xi.T @ Z
         Kna = 0.5 * (Kna + Kna.T)
         aff = to_voigt(sd.phi_ee, volume)
         nonaff = to_voigt(Kna, volume)
         return Tangent(aff - nonaff, aff, nonaff, int(net.sum()), int(rat.sum()), volume, flags,
-                       time.perf_counter() - t0, fac)
+                       time.perf_counter() - t0, fac, response)
 
     # --- measurements ---
 
