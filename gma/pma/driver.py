@@ -100,13 +100,8 @@ class DivergenceError(RuntimeError):
 # --------------------------------------------------------------------------
 # small files
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+# the record's own atomic write (temporary file in the same folder, fsync, rename)
+_atomic_write = record._atomic_write_bytes
 
 
 class TangentTable:

@@ -226,39 +226,28 @@ def minimize(fun, hess, x0, residual, tol: float, max_iterations: int = 500, spl
         else:
             fac = None
         slope = float(g @ p)
-        if not np.isfinite(slope) or slope >= 0:
-            # not a descent direction (indefinite reused factor, roundoff): refactor, shift up
-            keep = None
-            if hess_psd is not None and (level == 0 or getattr(fac, "kind", "") == "hessian"):
-                level, since_true = 1, 0
-            else:
-                mu = max(mu * 10.0, 1e-6)
-            failures += 1
-            if failures >= max_failures:
-                _fallback(fun, residual, res, tol, fallback_iterations, x_ref=x,
-                          stop=first_order_until, x_scale=x_scale)
-                x, E, g = res.x, res.energy, res.grad
-                failures = 0
-            continue
-        alpha = _cap(p, max_step, block)
         accepted = False
-        tiny = abs(slope) <= 1e-11 * max(abs(E), 1e-300)
-        while alpha > 1e-12:
-            xn = x + alpha * p
-            En, gn = fun(xn)
-            res.evaluations += 1
-            if np.isfinite(En):
-                if En <= E + 1e-4 * alpha * slope:
-                    accepted = True
-                    break
-                if tiny or En - E <= 1e-13 * abs(E):
-                    rn = residual(xn, gn)
-                    if rn < res.residual:
+        # no descent direction (an indefinite reused factor, round-off): a failure
+        if np.isfinite(slope) and slope < 0:
+            alpha = _cap(p, max_step, block)
+            tiny = abs(slope) <= 1e-11 * max(abs(E), 1e-300)
+            while alpha > 1e-12:
+                xn = x + alpha * p
+                En, gn = fun(xn)
+                res.evaluations += 1
+                if np.isfinite(En):
+                    if En <= E + 1e-4 * alpha * slope:
                         accepted = True
                         break
-            alpha *= 0.5
-            res.backtracks += 1
+                    if tiny or En - E <= 1e-13 * abs(E):
+                        rn = residual(xn, gn)
+                        if rn < res.residual:
+                            accepted = True
+                            break
+                alpha *= 0.5
+                res.backtracks += 1
         if not accepted:
+            # refactor; the Gauss-Newton matrix next, or a larger shift
             keep = None
             if hess_psd is not None and (level == 0 or getattr(fac, "kind", "") == "hessian"):
                 level, since_true = 1, 0
