@@ -270,3 +270,34 @@ def test_a_probe_that_triggers_a_rearrangement_is_flagged(tiny_run, tiny_scene):
 
 def tiny_scene_radii(sc):
     return np.full(sc.particles.count, sc.particles.radius)
+
+
+@pytest.mark.slow
+def test_state_from_contacts_npz_reproduces_the_step_rows(tiny_run, tiny_scene):
+    """The cross-check hook YADE's tests use: energy (pp, pw), wall forces and
+    stress recomputed from a contacts file equal the record to round-off."""
+    from gma.pma import state_from_contacts_npz
+
+    rec = read_record(tiny_run["dir"])
+    for k in tiny_scene.probe_steps():
+        ev = state_from_contacts_npz(tiny_run["dir"] / "contacts" / f"step_{k:04d}.npz",
+                                     scene=tiny_scene)
+        row = rec.steps[rec.steps["step"] == k].iloc[0]
+        for key in ("energy_pp", "energy_pw", "energy"):
+            assert ev[key] == pytest.approx(row[key], rel=1e-12)
+        for a in range(3):
+            assert ev["sigma"][a, a] == pytest.approx(row[f"sigma{a + 1}{a + 1}"], rel=1e-12)
+        # wall forces balance pairwise (x-/x+, ...) at equilibrium
+        wf = ev["wall_forces"]
+        np.testing.assert_allclose(wf[0::2] + wf[1::2], 0, atol=1e-8 * np.abs(wf).max())
+        z = ev["file"]
+        m = sum(1 for _ in z["id1"])
+        assert m == len(ev["contacts"]["id1"])
+        np.testing.assert_allclose(np.sort(ev["contacts"]["fn"]), np.sort(z["fn"]), rtol=1e-12)
+    # material from young/poisson gives the same numbers
+    k = tiny_scene.probe_steps()[-1]
+    m = tiny_scene.material
+    ev2 = state_from_contacts_npz(tiny_run["dir"] / "contacts" / f"step_{k:04d}.npz",
+                                  young=m.young, poisson=m.poisson)
+    row = rec.steps[rec.steps["step"] == k].iloc[0]
+    assert ev2["energy"] == pytest.approx(row["energy"], rel=1e-12)

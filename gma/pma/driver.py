@@ -32,11 +32,11 @@ Divergence (the run stops with DivergenceError naming the step and cause,
 the record of the completed steps intact): a non-finite energy or
 position, a particle centre outside the box, or an overlap above
 MAX_OVERLAP R.  Why 0.75 R: the Hertz law is a small-strain law used far
-beyond its range at the end of the paper's path; at relative density 0.99
-the largest overlap measured is 0.51 R (tiny scene, a sphere against a
-wall; sphere pairs stay below that), so the limit must lie above it, and an
-overlap of 0.75 R (centres 1.25 R apart, a wall 0.25 R from a centre) is
-reached on this path only by a runaway relaxation, not by a physical state.
+beyond its range at the end of the paper's path; the largest overlaps
+measured at the end are 0.56 R (small scene, relative density 0.983) and
+0.51 R (tiny at 0.99), sphere-wall contacts both, so the limit must lie above
+them, and an overlap of 0.75 R (centres 1.25 R apart, a wall 0.25 R from a
+centre) is reached on this path only by a runaway relaxation.
 
 Resume: re-running on an existing record continues after its last complete
 step from that step's checkpoint (RecordWriter(resume=True) drops probe rows
