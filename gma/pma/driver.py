@@ -203,7 +203,8 @@ def probe_signs(scheme: str) -> tuple[int, ...]:
     return (1, -1) if scheme == "central" else (1,)
 
 
-def relax_probes(system: System, A, c, x_eq, step: int, scene, factor=None, progress=None):
+def relax_probes(system: System, A, c, x_eq, step: int, scene, factor=None, progress=None,
+                 first_order_until=None):
     """Relax every perturbation of the scene's probe set from the equilibrium x_eq.
 
     Returns probes.csv rows (record.PROBE_COLUMNS + energy_pp, energy_pw,
@@ -227,7 +228,8 @@ def relax_probes(system: System, A, c, x_eq, step: int, scene, factor=None, prog
                 A2, c2, x2 = geometry.deform(A, c, x_eq, strain_tensor(de), pr.shear_mode)
                 pts, nrm = geometry.walls(A2, c2)
                 system.set_walls(pts, nrm, c2)
-                r = system.relax(x2, scene.pma.tolerance, scene.pma.max_iterations, factor=factor)
+                r = system.relax(x2, scene.pma.tolerance, scene.pma.max_iterations, factor=factor,
+                                 first_order_until=first_order_until)
                 xr = r.x.reshape(-1, 3)
                 check_state(system, xr, f"step {step}, probe {name} {sign:+d}")
                 cc = system.contacts(xr)
@@ -433,8 +435,12 @@ def compact(scene, packing_path, out_dir, resume: bool = True, verbose: bool = F
             rows = []
             if want_relax:
                 t0 = time.perf_counter()
+                # an unjammed state (no load-bearing network): its contacts of
+                # vanishing overlap converge like the compaction increments
+                unjammed = bool(system.rattlers(x).all())
                 rows = relax_probes(system, A, c, x, k, scene, factor=r.factor,
-                                    progress=log if verbose else None)
+                                    progress=log if verbose else None,
+                                    first_order_until=FIRST_ORDER_UNTIL if unjammed else None)
                 flag_rearrangements(rows, m["energy"], phi_e,
                                     tangent_K(tan) if tan is not None else None,
                                     floor_abs=energy_floor(law, system.radius))

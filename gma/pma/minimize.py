@@ -1,4 +1,4 @@
-"""Energy minimisation: damped Newton on a sparse Hessian, L-BFGS fallback.
+"""Energy minimisation: damped Newton on a sparse Hessian, L-BFGS phases.
 
 Knows no physics: it takes callables.
 
@@ -18,21 +18,41 @@ Knows no physics: it takes callables.
   stiffness, so the shift costs nothing there); the remaining dofs (no
   gradient, no curvature: free particles) are held.
 
-Newton step: (H + mu I) p = -g by sparse LU (SuperLU, symmetric ordering,
-diagonal pivots, so the signs of U's diagonal are the inertia of H: a
-negative pivot means H + mu I is not positive definite and mu grows, a
-Levenberg shift).  Line search: backtracking (Armijo) on the energy, with the
-step capped to ``max_step`` per block (trust region), so the unbounded
-derivative of the Hertz stiffness at contact onset (k ~ overlap^1/2) costs a
-few backtracks, not a stall.  Where the predicted decrease is below the
-resolution of the energy (the last iterations at tight tolerances) a step is
-accepted when it lowers the residual instead.  mu shrinks after full steps.
-A factorisation can be reused over iterations (and supplied from outside, e.g.
-the equilibrium Hessian for a probe relaxation) while the residual keeps
-dropping fast (modified Newton); otherwise it is refactorised.
+* ``hess_psd(x, dofs)`` (optional): a positive semi-definite approximation
+  (for contacts: the Gauss-Newton part, without the negative prestress
+  terms) used where the Hessian is indefinite.
+
+Phases.  With ``first_order_until`` set, scipy's L-BFGS-B runs first until the
+residual is below it (after a load increment the packing travels a long,
+rough path of rearrangements, where a factorisation per step is wasted), and
+again for two decades of residual whenever damped Newton crawls (three steps
+in a row with alpha < 1/4, e.g. at the jamming transition), within a total
+of ``first_order_iterations`` L-BFGS iterations per call; Newton does the
+quadratic end game.  Measured on the small scene: 10-30x faster than Newton
+alone.
+
+Newton step: H p = -g by sparse LU (SuperLU, symmetric ordering, diagonal
+pivots, so the signs of U's diagonal are the inertia: a negative pivot means
+H is not positive definite).  Where H is indefinite, ``hess_psd`` is
+factorised instead (for ``retry_true`` iterations before H is tried again);
+without it, or if that is singular, a Levenberg shift mu I grows (x10) until
+the matrix is positive definite.  Line search: backtracking (Armijo) on the
+energy, with the step capped to ``max_step`` per block (trust region), so the
+unbounded derivative of the Hertz stiffness at contact onset (k ~
+overlap^1/2) costs a few backtracks, not a stall; after a full step whose end
+still slopes down (a degenerate minimum, E ~ overlap^2.5 of a contact that
+should open, where Newton only gets to a third), one secant extrapolation
+is tried.  Where the predicted decrease is below the resolution of the
+energy (the last iterations at tight tolerances) a step is accepted when it
+lowers the residual instead.  A factorisation can be reused over iterations
+(and supplied from outside, e.g. the equilibrium Hessian for a probe
+relaxation) while the residual drops by ``reuse_rate`` per step (modified
+Newton); otherwise it is refactorised.
 
 After ``max_failures`` failed Newton steps in a row, ``fallback_iterations``
-of scipy's L-BFGS-B run before Newton resumes.
+of L-BFGS-B run before Newton resumes.  The result reports ``converged``, the
+residual, the iterations (Newton steps plus one per L-BFGS burst), the
+L-BFGS evaluations (``fallback_iterations``), factorisations and backtracks.
 """
 from __future__ import annotations
 
@@ -172,6 +192,7 @@ def minimize(fun, hess, x0, residual, tol: float, max_iterations: int = 500, spl
         _fallback(fun, residual, res, tol, first_order_iterations, x_ref=x,
                   stop=max(first_order_until, tol), x_scale=x_scale)
         x, E, g = res.x, res.energy, res.grad
+    budget = first_order_iterations - res.fallback_iterations  # L-BFGS evaluations left
     failures = 0
     mu = 0.0
     keep = factor            # a factorisation that may be reused
@@ -292,10 +313,12 @@ def minimize(fun, hess, x0, residual, tol: float, max_iterations: int = 500, spl
         # damped Newton crawling (contacts closing along the step, the jamming
         # transition): back to cheap L-BFGS iterations for two decades of residual
         short = short + 1 if alpha < 0.25 else 0
-        if first_order_until is not None and short >= 3 and res.residual > tol:
+        if first_order_until is not None and short >= 3 and res.residual > tol and budget > 0:
             short = 0
-            _fallback(fun, residual, res, tol, first_order_iterations, x_ref=x,
+            used = res.fallback_iterations
+            _fallback(fun, residual, res, tol, budget, x_ref=x,
                       stop=max(tol, 1e-2 * res.residual), x_scale=x_scale)
+            budget -= res.fallback_iterations - used
             x, E, g = res.x, res.energy, res.grad
             keep = None
         if callback is not None:
