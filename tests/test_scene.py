@@ -33,7 +33,10 @@ def test_paper_scene_is_the_papers():
     assert sc.material.young == 7e9 and sc.material.poisson == 0.30
     assert sc.particles.rel_density == 0.58 and sc.loading.final_eps33 == 0.41
     assert sc.contact.friction == 0 and sc.body_forces.gravity == (0.0, 0.0, 0.0)
-    assert sc.probes.set == "paper9" and sc.probes.magnitude == 1e-4
+    # 2e-5 rather than the 1e-4 first planned: YADE probes at 1e-4 rearranged the
+    # small packing (see scenes/paper.toml); tiny keeps 1e-4.
+    assert sc.probes.set == "paper9" and sc.probes.magnitude == 2e-5
+    assert sc.probes.scheme == "central"
     assert len(sc.loading.probe_eps33) == 41
 
 
