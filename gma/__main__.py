@@ -43,6 +43,11 @@ def _fit(args) -> int:
     return fit_run_dir(args.run_dir, out=args.out)
 
 
+def _shear_modes(args) -> int:
+    from gma.shearmodes import main_cli
+    return main_cli(args)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m gma", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -61,6 +66,13 @@ def main(argv=None) -> int:
     p.add_argument("run_dir")
     p.add_argument("--out", default=None, help="default: RUN_DIR/fit.csv")
     p.set_defaults(func=_fit)
+    p = sub.add_parser("shear-modes", help="derive the record of a finished run in the other "
+                                           "shear-probe mode (re-probes the shear perturbations)")
+    p.add_argument("run_dir", help="a complete record, e.g. runs/small/pma")
+    p.add_argument("--mode", default="slide", choices=("tilt", "slide"))
+    p.add_argument("--out", default=None, help="default: runs/<scene>-<mode>/<engine>")
+    p.add_argument("--yade", default="yade", help="YADE executable (YADE records)")
+    p.set_defaults(func=_shear_modes)
     args = parser.parse_args(argv)
     from gma.scene import SceneError
     from gma.record import RecordError
