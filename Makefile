@@ -10,7 +10,7 @@ YADE    := yade
 VENV_STAMP := .venv/.installed
 YADE_STAMP := .venv/.yade-checked
 
-.PHONY: help setup setup-python setup-yade packing compact fit report report-only study bench \
+.PHONY: help setup setup-python setup-yade packing compact fit report report-only shear-modes study bench \
         test test-fast clean clean-runs
 .DELETE_ON_ERROR:
 
@@ -19,6 +19,7 @@ help:
 	@echo "make compact [SCENE=small] [ENGINE=yade|pma] [THREADS=n]"
 	@echo "make fit     [SCENE=small] [ENGINE=yade|pma]"
 	@echo "make report-only [SCENE=small]       the report from whatever records exist now"
+	@echo "make shear-modes [SCENE=small] [ENGINE=yade|pma]  the run with slide-mode shear probes"
 	@echo "make study   [SCENE=small]           what accuracy costs in time"
 	@echo "make bench                           speed figures (printed and CSV)"
 	@echo "make test                            the whole test suite (what CI runs)"
@@ -75,6 +76,14 @@ $(REPORT): $(foreach e,$(ENGINES),$(RUN)/$(e)/fit.csv) $(wildcard reports/$(SCEN
 # The report from whatever exists now (a missing engine or fit is stated in the report).
 report-only: | $(VENV_STAMP)
 	$(PYTHON) -m analysis report $(SCENE) --runs runs --out reports
+
+# The same run with shear probes in the other mode (issue 8): derived from the finished
+# tilt record by re-probing its shear perturbations, then fitted: runs/<scene>-slide/<engine>/.
+SHEAR_MODE ?= slide
+shear-modes: runs/$(SCENE)-$(SHEAR_MODE)/$(ENGINE)/fit.csv
+runs/$(SCENE)-$(SHEAR_MODE)/$(ENGINE)/fit.csv: $(RUN)/$(ENGINE)/complete | $(VENV_STAMP)
+	$(PYTHON) -m gma shear-modes $(RUN)/$(ENGINE) --mode $(SHEAR_MODE)
+	$(PYTHON) -m gma fit runs/$(SCENE)-$(SHEAR_MODE)/$(ENGINE)
 
 test: setup
 	$(PYTHON) -m pytest -q

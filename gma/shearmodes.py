@@ -198,13 +198,17 @@ def derive(run_dir, out_dir=None, mode: str = "slide", yade: str = "yade", log=p
         raise ValueError(f"{run_dir}: already in shear mode {mode!r}")
     sc = mode_scene(base, mode)
     out = Path(out_dir) if out_dir else derived_dir(run_dir, mode)
-    if (out / "complete").exists():
-        log(f"{out}: complete already (delete it to derive again)")
-        return out
-    names = shear_probe_names(base.probes.set)
-    t_start = time.time()
     # the work area: YADE's JSON per probe point (kept, so a rerun resumes)
     work = out.parent / f".{out.name}.derive"
+    src_time = (run_dir / "complete").stat().st_mtime
+    if (out / "complete").exists():
+        if (out / "complete").stat().st_mtime >= src_time:
+            log(f"{out}: complete already, newer than {run_dir} (delete it to derive again)")
+            return out
+        log(f"{out}: older than {run_dir}: derived again")
+        shutil.rmtree(work, ignore_errors=True)
+    names = shear_probe_names(base.probes.set)
+    t_start = time.time()
     work.mkdir(parents=True, exist_ok=True)
     scene_path = work / "scene.toml"
     scene_path.write_text(scene_toml(sc))
