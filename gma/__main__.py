@@ -48,6 +48,11 @@ def _shear_modes(args) -> int:
     return main_cli(args)
 
 
+def _study(args) -> int:
+    from gma.study import main as study_main
+    return study_main(args.rest)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m gma", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -73,6 +78,10 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=None, help="default: runs/<scene>-<mode>/<engine>")
     p.add_argument("--yade", default="yade", help="YADE executable (YADE records)")
     p.set_defaults(func=_shear_modes)
+    p = sub.add_parser("study", help="what accuracy costs in time (gma.study; --help there)",
+                       add_help=False)
+    p.add_argument("rest", nargs=argparse.REMAINDER)
+    p.set_defaults(func=_study)
     args = parser.parse_args(argv)
     from gma.scene import SceneError
     from gma.record import RecordError
