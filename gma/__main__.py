@@ -53,6 +53,12 @@ def _study(args) -> int:
     return study_main(args.rest)
 
 
+def _sensitivity(args) -> int:
+    from gma.sensitivity import study_run_dir
+    study_run_dir(args.run_dir, out=args.out)
+    return 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m gma", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -78,6 +84,11 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=None, help="default: runs/<scene>-<mode>/<engine>")
     p.add_argument("--yade", default="yade", help="YADE executable (YADE records)")
     p.set_defaults(func=_shear_modes)
+    p = sub.add_parser("sensitivity", help="refit a fit table with its shear components scaled "
+                                           "down (1, 0.3, 0.1, 0.03, 0.01)")
+    p.add_argument("run_dir", help="a record with fit.csv")
+    p.add_argument("--out", default=None, help="default: RUN_DIR/sensitivity.csv")
+    p.set_defaults(func=_sensitivity)
     p = sub.add_parser("study", help="what accuracy costs in time (gma.study; --help there)",
                        add_help=False)
     p.add_argument("rest", nargs=argparse.REMAINDER)
