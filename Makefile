@@ -77,6 +77,13 @@ $(REPORT): $(foreach e,$(ENGINES),$(RUN)/$(e)/fit.csv) $(wildcard reports/$(SCEN
 report-only: | $(VENV_STAMP)
 	$(PYTHON) -m analysis report $(SCENE) --runs runs --out reports
 
+# What accuracy costs in time (gma.study): reports/<scene>/study.csv from the finished records.
+# STUDY=quick: one probe point, a few settings (about a minute on tiny).
+STUDY ?= default
+study: $(foreach e,$(ENGINES),$(RUN)/$(e)/complete) | $(VENV_STAMP) $(YADE_STAMP)
+	OMP_NUM_THREADS=1 $(PYTHON) -m gma study $(SCENE) --runs runs --out reports --mode $(STUDY) \
+	  --engines "$(ENGINES)"
+
 # The same run with shear probes in the other mode (issue 8): derived from the finished
 # tilt record by re-probing its shear perturbations, then fitted: runs/<scene>-slide/<engine>/.
 SHEAR_MODE ?= slide

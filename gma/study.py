@@ -173,7 +173,7 @@ def evaluate(C_or_probe, ref: dict) -> dict:
     out = {**c_errors(C, ref["C"]), **param_errors(params, ref["params"])}
     out.update({k: v for k, v in ortho(C).items()})
     out.update({f"fit_{k}": v for k, v in params.items()})
-    pflags = tuple(getattr(C_or_probe, "flags", ()))
+    pflags = tuple(C_or_probe.flags) if hasattr(C_or_probe, "C") else ()
     out["flags"] = ";".join(dict.fromkeys(pflags + fflags))
     return out
 
@@ -404,14 +404,6 @@ def recommend(table: pd.DataFrame, engine: str, baseline: dict, target_c=TARGET_
     return best
 
 
-def _parse_value(knob, v):
-    if knob in ("scheme", "probes"):
-        return str(v)
-    if knob == "threads":
-        return int(v)
-    return float(v)
-
-
 def run_study(scene_path, runs="runs", reports="reports", mode="default", engines=("yade", "pma"),
               jobs=None, fresh=False, target_c=TARGET_C, target_params=TARGET_PARAMS,
               log=None) -> Path:
@@ -437,6 +429,7 @@ def run_study(scene_path, runs="runs", reports="reports", mode="default", engine
         point_rows.append({"engine": engine, "knob": knob, "value": value,
                            "value_text": _fmt_value(value), "setting": setting_key(setting),
                            "default": int(default), "step": step, "eps33": eps33, **info, **ev})
+        return ev
 
     for engine in engines:
         rec = run_root / engine
@@ -550,14 +543,13 @@ def _run_yade_plan(scene, rec, points, refs, plan, base, work, jobs, fresh, add_
     def finish(e, d, cached):
         pr, info = yade_measure(d, e["setting"])
         for knob, value in e["uses"]:
-            add_row("yade", knob, value, e["setting"], e["setting"] == base and knob != "recommended",
+            ev = add_row("yade", knob, value, e["setting"], e["setting"] == base and knob != "recommended",
                     e["step"], e["eps"], pr, info, refs[e["step"]])
         done[0] += 1
         if not cached:
             run_seconds.append(info["process_seconds"])
         per = float(np.mean(run_seconds)) if run_seconds else 0.0
         left = per * (total - done[0]) / max(1, jobs)
-        ev = evaluate(pr, refs[e["step"]])
         log(f"study: yade {done[0]}/{total} {setting_key(e['setting'])} step {e['step']}"
             f"{' (alone)' if e['alone'] and jobs > 1 else ''}: {info['seconds']:.1f} s, "
             f"{info['iterations']} DEM steps, err_C {ev['err_C']:.2e}, err_params "
@@ -584,10 +576,9 @@ def _run_pma_plan(pts, refs, plan, base, add_row, log, t_start):
     for knob, value, setting in plan:
         for step, pt in pts.items():
             measured, info = pt.run(setting)
-            add_row("pma", knob, value, setting, setting == base and knob != "recommended",
-                    step, pt.eps33, measured, info, refs[step])
+            ev = add_row("pma", knob, value, setting, setting == base and knob != "recommended",
+                         step, pt.eps33, measured, info, refs[step])
             k += 1
-            ev = evaluate(measured, refs[step])
             log(f"study: pma {k}/{total} {knob} = {_fmt_value(value)} step {step}: "
                 f"{info['seconds']:.2f} s, err_C {ev['err_C']:.2e}, err_params "
                 f"{ev['err_params']:.2e}; elapsed {_fmt_time(time.time() - t_start)}")
@@ -607,6 +598,6 @@ def main(argv=None) -> int:
     p.add_argument("--target-params", type=float, default=TARGET_PARAMS)
     a = p.parse_args(argv)
     run_study(scene_mod.resolve(a.scene), a.runs, a.out, a.mode,
-              tuple(e for e in a.engines.split(",") if e), a.jobs, a.fresh, a.target_c,
+              tuple(a.engines.replace(",", " ").split()), a.jobs, a.fresh, a.target_c,
               a.target_params)
     return 0
