@@ -1,4 +1,4 @@
-"""``python -m gma.pma compact SCENE --packing PACKING --out RUN_DIR [-v]``
+"""``python -m gma.pma compact SCENE --packing PACKING --out RUN_DIR [-v] [--executor serial|local|dask] [--workers N] [--scheduler tcp://host:port]``
 
 Runs (or resumes, when RUN_DIR holds a record of the same scene) the die
 compaction of SCENE with the in-house engine and writes the run record.
@@ -22,17 +22,41 @@ def main(argv=None) -> int:
                    help="refuse to continue an existing record instead of resuming it")
     p.add_argument("--stop-after", type=int, default=None, help="stop after this step (tests)")
     p.add_argument("-v", "--verbose", action="store_true", help="a line per probe relaxation")
+    p.add_argument("--executor", default=None,
+                   help="probe relaxations: serial, local (a process pool, the default) or dask "
+                        "(default: $EXECUTOR or local; gma.parallel)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="pool size (default: $WORKERS or all cores)")
+    p.add_argument("--scheduler", default=None,
+                   help="Dask scheduler address tcp://host:port (default: $SCHEDULER; none: a "
+                        "LocalCluster)")
     args = parser.parse_args(argv)
 
     from gma import scene as scene_mod
     from gma.packing import PackingError
     from gma.pma.driver import DivergenceError, compact
     from gma.record import RecordError
+    from gma import parallel
 
     try:
         sc = scene_mod.load(scene_mod.resolve(args.scene))
-        compact(sc, args.packing, args.out, resume=not args.no_resume, verbose=args.verbose,
-                stop_after=args.stop_after)
+    except scene_mod.SceneError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        # made (and a Dask scheduler contacted) before any work starts
+        executor = parallel.from_env(args.workers, args.scheduler, args.executor)
+    except parallel.ExecutorError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        with executor:
+            print(f"pma: probe relaxations on {executor.describe()}", flush=True)
+            compact(sc, args.packing, args.out, resume=not args.no_resume, verbose=args.verbose,
+                    stop_after=args.stop_after, executor=executor)
+    except parallel.TaskError as exc:
+        print(f"error: a probe task failed: {exc}", file=sys.stderr)
+        return 3
     except (scene_mod.SceneError, RecordError, PackingError, FileNotFoundError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -204,7 +204,7 @@ def probe_signs(scheme: str) -> tuple[int, ...]:
 
 
 def relax_probes(system: System, A, c, x_eq, step: int, scene, factor=None, progress=None,
-                 first_order_until=None):
+                 first_order_until=None, executor=None):
     """Relax every perturbation of the scene's probe set from the equilibrium x_eq.
 
     Returns probes.csv rows (record.PROBE_COLUMNS + energy_pp, energy_pw,
@@ -212,45 +212,108 @@ def relax_probes(system: System, A, c, x_eq, step: int, scene, factor=None, prog
     the equilibrium: a contact onset within +/- h makes the energy non-smooth
     there, so probe and Hessian C differ by more than O(h^2)); the system's
     walls are restored afterwards.
+
+    ``executor`` (gma.parallel, kind local or dask): the probes run as
+    independent tasks (probe_task), each worker rebuilding the System from
+    x_eq; rows come back in the probe-set order whatever order they finish
+    in.  Without one (or a serial one) they run here, reusing ``factor``.
     """
     pr = scene.probes
-    h = pr.magnitude
+    items = [(name, unit, sign) for name, unit in PROBE_SETS[pr.set]
+             for sign in probe_signs(pr.scheme)]
+    if executor is not None and executor.kind != "serial":
+        tasks = [{"key": f"pma-step{step:04d}-{name}{sign:+d}", "scene": scene.to_dict(),
+                  "radii": system.radii, "A": np.asarray(A, dtype=float),
+                  "c": np.asarray(c, dtype=float), "x_eq": np.asarray(x_eq, dtype=float),
+                  "step": step, "probe": name, "sign": sign,
+                  "first_order_until": first_order_until} for name, _, sign in items]
+        rows = executor.map(probe_task, tasks)
+        if progress:
+            progress(f"    {len(rows)} probes on {executor.describe()}: "
+                     f"{sum(r['seconds'] for r in rows):.2f} s of relaxation")
+        return rows
     rows = []
     base_walls = (system.wall_points, system.wall_normals, system.centre)
-    total = len(PROBE_SETS[pr.set]) * len(probe_signs(pr.scheme))
-    done = 0
     keys0 = contact_keys(system.contacts(x_eq))
     try:
-        for name, unit in PROBE_SETS[pr.set]:
-            for sign in probe_signs(pr.scheme):
-                t0 = time.perf_counter()
-                de = [h * sign * float(u) for u in unit]
-                A2, c2, x2 = geometry.deform(A, c, x_eq, strain_tensor(de), pr.shear_mode)
-                pts, nrm = geometry.walls(A2, c2)
-                system.set_walls(pts, nrm, c2)
-                r = system.relax(x2, scene.pma.tolerance, scene.pma.max_iterations, factor=factor,
-                                 first_order_until=first_order_until)
-                xr = r.x.reshape(-1, 3)
-                check_state(system, xr, f"step {step}, probe {name} {sign:+d}")
-                cc = system.contacts(xr)
-                epp, epw = kernel.energies(cc, system.law)
-                row = {"step": step, "probe": name, "sign": sign,
-                       **dict(zip(STRAIN_COLUMNS, de)),
-                       "energy": epp + epw, "residual": r.residual, "iterations": r.iterations,
-                       "seconds": time.perf_counter() - t0,
-                       "flag": "" if r.converged else "not_converged",
-                       "energy_pp": epp, "energy_pw": epw, "volume": geometry.volume(A2),
-                       "magnitude": h,
-                       "contacts_changed": int(len(np.setxor1d(keys0, contact_keys(cc))))}
-                rows.append(row)
-                done += 1
-                if progress:
-                    progress(f"    probe {name:>5} {sign:+d} ({done}/{total}): {r.iterations} it, "
-                             f"residual {r.residual:.1e}, {row['seconds']:.2f} s"
-                             f"{'' if r.converged else ' NOT CONVERGED'}")
+        for done, (name, unit, sign) in enumerate(items, start=1):
+            row = _relax_one(system, A, c, x_eq, keys0, step, scene, name, unit, sign, factor,
+                             first_order_until)
+            rows.append(row)
+            if progress:
+                progress(f"    probe {name:>5} {sign:+d} ({done}/{len(items)}): "
+                         f"{row['iterations']} it, residual {row['residual']:.1e}, "
+                         f"{row['seconds']:.2f} s{'' if not row['flag'] else ' NOT CONVERGED'}")
     finally:
         system.set_walls(*base_walls)
     return rows
+
+
+def _relax_one(system, A, c, x_eq, keys0, step, scene, name, unit, sign, factor,
+               first_order_until) -> dict:
+    """One probe relaxation (perturbation ``name`` at ``sign`` h) from x_eq: its probes.csv row.
+    Leaves the system's walls on the perturbed box."""
+    pr = scene.probes
+    h = pr.magnitude
+    t0 = time.perf_counter()
+    de = [h * sign * float(u) for u in unit]
+    A2, c2, x2 = geometry.deform(A, c, x_eq, strain_tensor(de), pr.shear_mode)
+    pts, nrm = geometry.walls(A2, c2)
+    system.set_walls(pts, nrm, c2)
+    r = system.relax(x2, scene.pma.tolerance, scene.pma.max_iterations, factor=factor,
+                     first_order_until=first_order_until)
+    xr = r.x.reshape(-1, 3)
+    check_state(system, xr, f"step {step}, probe {name} {sign:+d}")
+    cc = system.contacts(xr)
+    epp, epw = kernel.energies(cc, system.law)
+    return {"step": step, "probe": name, "sign": sign,
+            **dict(zip(STRAIN_COLUMNS, de)),
+            "energy": epp + epw, "residual": r.residual, "iterations": r.iterations,
+            "seconds": time.perf_counter() - t0,
+            "flag": "" if r.converged else "not_converged",
+            "energy_pp": epp, "energy_pw": epw, "volume": geometry.volume(A2),
+            "magnitude": h,
+            "contacts_changed": int(len(np.setxor1d(keys0, contact_keys(cc))))}
+
+
+# Worker-side cache of probe_task: the System, its equilibrium factor and contact keys of the
+# last probe point seen (a worker gets many tasks of the same point in a row).
+_TASK_CACHE: dict = {}
+
+
+def probe_task(task: dict) -> dict:
+    """One probe relaxation as an independent task (gma.parallel): its probes.csv row.
+
+    task: scene (Scene.to_dict()), radii (N,) m, A (3, 3) and c (3,) m the
+    die, x_eq (N, 3) m the equilibrium, step, probe (name in the scene's
+    set), sign, first_order_until.  The System is rebuilt from these (and
+    kept for the next task of the same point); the equilibrium factor is
+    recomputed once per point by a Newton relaxation from x_eq.
+    """
+    from gma import scene as scene_mod
+
+    x_eq = np.asarray(task["x_eq"], dtype=float)
+    ident = (task["step"], x_eq.shape, hash(x_eq.tobytes()),
+             json.dumps(task["scene"], sort_keys=True, default=str))
+    cached = _TASK_CACHE.get("point")
+    if cached is None or cached[0] != ident:
+        sc = scene_mod.from_dict(task["scene"])
+        law = kernel.Law.from_scene(sc)
+        pts, nrm = geometry.walls(task["A"], task["c"])
+        system = System(task["radii"], law, pts, nrm, task["c"])
+        r0 = system.relax(x_eq, sc.pma.tolerance, sc.pma.max_iterations)
+        keys0 = contact_keys(system.contacts(x_eq))
+        cached = (ident, sc, system, r0.factor, keys0)
+        _TASK_CACHE["point"] = cached
+    _, sc, system, factor, keys0 = cached
+    unit = dict(PROBE_SETS[sc.probes.set])[task["probe"]]
+    pts, nrm = geometry.walls(task["A"], task["c"])
+    try:
+        return _relax_one(system, task["A"], task["c"], x_eq, keys0, task["step"], sc,
+                          task["probe"], unit, int(task["sign"]), factor,
+                          task.get("first_order_until"))
+    finally:
+        system.set_walls(pts, nrm, task["c"])
 
 
 def energy_floor(law: kernel.Law, radius: float) -> float:
@@ -336,11 +399,13 @@ def _fmt_time(s: float) -> str:
 
 
 def compact(scene, packing_path, out_dir, resume: bool = True, verbose: bool = False,
-            log=None, stop_after: int | None = None) -> Path:
+            log=None, stop_after: int | None = None, executor=None) -> Path:
     """Run (or resume) the compaction of ``scene`` (Scene or path); returns out_dir.
 
     ``stop_after``: stop after committing that step (tests); ``log``: a
-    function taking a line (default: print to stdout, flushed).
+    function taking a line (default: print to stdout, flushed); ``executor``:
+    a gma.parallel executor for the probe relaxations (relax_probes; default
+    serial, here).
     """
     from gma import scene as scene_mod
 
@@ -440,7 +505,8 @@ def compact(scene, packing_path, out_dir, resume: bool = True, verbose: bool = F
                 unjammed = bool(system.rattlers(x).all())
                 rows = relax_probes(system, A, c, x, k, scene, factor=r.factor,
                                     progress=log if verbose else None,
-                                    first_order_until=FIRST_ORDER_UNTIL if unjammed else None)
+                                    first_order_until=FIRST_ORDER_UNTIL if unjammed else None,
+                                    executor=executor)
                 flag_rearrangements(rows, m["energy"], phi_e,
                                     tangent_K(tan) if tan is not None else None,
                                     floor_abs=energy_floor(law, system.radius))
