@@ -301,3 +301,20 @@ def test_state_from_contacts_npz_reproduces_the_step_rows(tiny_run, tiny_scene):
                                   young=m.young, poisson=m.poisson)
     row = rec.steps[rec.steps["step"] == k].iloc[0]
     assert ev2["energy"] == pytest.approx(row["energy"], rel=1e-12)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", ["hessian", "relax"])
+def test_pma_probes_setting_chooses_what_is_computed(mode, tiny_scene, tiny_packing_file, tmp_path):
+    sc = tiny_scene.with_changes(loading={"final_eps33": 0.2, "probe_eps33": [0.2], "increment": 0.05},
+                                 pma={"probes": mode})
+    out = tmp_path / "pma"
+    driver.compact(sc, tiny_packing_file, out, log=lambda s: None)
+    rec = read_record(out)
+    k = sc.probe_steps()[0]
+    z = rec.contacts(k)
+    tan = driver.read_tangent(out / "tangent.csv") if (out / "tangent.csv").exists() else []
+    if mode == "hessian":
+        assert len(rec.probes) == 0 and "C_hessian" in z and [t["step"] for t in tan] == [k]
+    else:
+        assert len(rec.probes) == 18 and "C_hessian" not in z and tan == []
