@@ -306,7 +306,7 @@ def test_state_from_contacts_npz_reproduces_the_step_rows(tiny_run, tiny_scene):
 @pytest.mark.slow
 @pytest.mark.parametrize("mode", ["hessian", "relax"])
 def test_pma_probes_setting_chooses_what_is_computed(mode, tiny_scene, tiny_packing_file, tmp_path):
-    sc = tiny_scene.with_changes(loading={"final_eps33": 0.2, "probe_eps33": [0.2], "increment": 0.05},
+    sc = tiny_scene.with_changes(loading={"final_eps33": 0.08, "probe_eps33": [0.08]},
                                  pma={"probes": mode})
     out = tmp_path / "pma"
     driver.compact(sc, tiny_packing_file, out, log=lambda s: None)
