@@ -1,0 +1,215 @@
+"""Shear-probe modes (issue 8): 'tilt' and 'slide' give the same normal components, 'slide'
+measures (almost) no shear stiffness, the derived slide record fits, and the shear
+sensitivity study recovers known parameters on a synthetic record."""
+from __future__ import annotations
+
+import json
+import subprocess
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from gma import geometry, model, shearmodes, sensitivity
+from gma.conventions import PROBE_SETS
+from gma.fit import ORTHO9, PARAM_NAMES
+from gma.fitrun import fit_record
+from gma.record import read_record
+from gma.pma import driver, kernel
+from gma.pma.system import System
+
+from conftest import REPO, SCENES, require_yade
+
+NORMAL = ("C11", "C22", "C33", "C12", "C13", "C23")
+SHEAR = ("C44", "C55", "C66")
+# Slide-mode shear components over tilt-mode C44 of the same jammed point.  The exact slide
+# tangent is zero (shearmodes docstring); relaxed probes return to the equilibrium, so the
+# measured ones are relaxation noise: measured |C| / C44_tilt ~ 1e-8 on tiny (pma), 1e-15 for
+# the tangent.  The bound is the issue's "small fraction".
+SLIDE_FRACTION = 1e-3
+TANGENT_FRACTION = 1e-9
+
+
+@pytest.fixture(scope="module")
+def tiny_records(tiny_scene, tiny_packing, tmp_path_factory):
+    """A tiny gma.pma record (tilt, the scene's) and the slide record derived from it."""
+    root = tmp_path_factory.mktemp("shear_modes")
+    pk = root / "packing.npz"
+    tiny_packing.save(pk)
+    tilt = root / "tiny" / "pma"
+    driver.compact(tiny_scene, pk, tilt, log=lambda line: None)
+    slide = shearmodes.derive(tilt, log=lambda line: None)
+    return tilt, slide
+
+
+def _measured(run_dir):
+    return fit_record(read_record(run_dir)).set_index("step")
+
+
+def test_derived_record_is_a_complete_slide_record(tiny_records, tiny_scene):
+    tilt, slide = tiny_records
+    assert slide == tilt.parent.parent / "tiny-slide" / "pma"
+    assert (slide / "complete").exists()
+    rec = read_record(slide)
+    meta = rec.meta
+    assert meta["scene"]["probes"]["shear_mode"] == "slide"
+    sc = shearmodes.mode_scene(tiny_scene, "slide")
+    assert meta["scene_hash"] == sc.hash and meta["scene_name"] == "tiny-slide"
+    d = meta["derived_from"]
+    assert d["from_shear_mode"] == "tilt" and d["recomputed_probes"] == ["23", "13", "12"]
+    src = read_record(tilt)
+    pd.testing.assert_frame_equal(rec.steps, src.steps)
+    assert len(rec.probes) == len(src.probes)
+    assert rec.contact_steps() == src.contact_steps()
+    # the scene's TOML text reloads to the same scene
+    from gma.scene import from_dict
+    import tomllib
+    assert from_dict(tomllib.loads(shearmodes.scene_toml(sc))).hash == sc.hash
+    # deriving again is a no-op
+    assert shearmodes.derive(tilt, log=lambda line: None) == slide
+
+
+def test_normal_components_identical_in_both_modes(tiny_records, tiny_scene):
+    """Relaxed normal probes in slide mode equal the tilt record's rows (same maps, same
+    deterministic relaxation), and so do the normal blocks of the two exact tangents."""
+    tilt, slide = tiny_records
+    names = [n for n, _ in PROBE_SETS[tiny_scene.probes.set] if n not in ("23", "13", "12")]
+    src = read_record(tilt)
+    sc_slide = shearmodes.mode_scene(tiny_scene, "slide")
+    for k in tiny_scene.probe_steps():
+        rows, tan_s, _ = shearmodes.pma_shear_probes(tilt, k, sc_slide, names)
+        ref = src.probes[src.probes["step"] == k].set_index(["probe", "sign"])
+        for r in rows:
+            assert r["energy"] == pytest.approx(float(ref.loc[(r["probe"], r["sign"]), "energy"]),
+                                                rel=1e-12)
+        _, tan_t, _ = shearmodes.pma_shear_probes(tilt, k, tiny_scene, [])
+        np.testing.assert_allclose(tan_s.hessian[:3, :3], tan_t.hessian[:3, :3], rtol=1e-9)
+    a, b = _measured(tilt), _measured(slide)
+    for c in NORMAL:
+        np.testing.assert_allclose(b[c], a[c], rtol=1e-12)
+
+
+def test_slide_measures_almost_no_shear_stiffness(tiny_records, tiny_scene):
+    tilt, slide = tiny_records
+    a, b = _measured(tilt), _measured(slide)
+    jammed = a.index[a["C44"] > 0]
+    assert len(jammed) >= 2
+    for k in jammed:
+        ref = float(a.loc[k, "C44"])
+        assert min(float(a.loc[k, c]) for c in SHEAR) > 0.1 * ref     # tilt resists shear
+        for c in SHEAR:
+            assert abs(float(b.loc[k, c])) < SLIDE_FRACTION * ref, (k, c, b.loc[k, c], ref)
+    # the exact slide tangent (tangent.csv of the derived record): zero shear, no coupling
+    tt = {int(r["step"]): r for r in driver.read_tangent(tilt / "tangent.csv")}
+    ts = {int(r["step"]): r for r in driver.read_tangent(slide / "tangent.csv")}
+    for k in jammed:
+        ref = tt[k]["hess_C44"]
+        for c in ("C44", "C55", "C66", "C14", "C15", "C16", "C34", "C36", "C45"):
+            assert abs(ts[k]["hess_" + c]) < TANGENT_FRACTION * ref, (k, c)
+        for c in ("C11", "C33", "C12", "C13"):
+            assert ts[k]["hess_" + c] == pytest.approx(tt[k]["hess_" + c], rel=1e-9)
+
+
+def test_slide_tangent_matches_slide_probe_relaxations_off_equilibrium_walls(tiny_records,
+                                                                             tiny_scene):
+    """The slide tangent against relaxed probes of a general (normal + shear) increment:
+    the shear part of the increment adds nothing to the relaxed energy in slide mode."""
+    tilt, _ = tiny_records
+    k = tiny_scene.probe_steps()[-1]
+    sc = tiny_scene
+    with np.load(tilt / "contacts" / f"step_{k:04d}.npz") as z:
+        radii, eps = np.array(z["radii"]), float(z["eps33"])
+    x = driver.load_checkpoint(tilt / "state" / f"step_{k:04d}.npz")
+    A, c, pts, nrm = driver._die(sc.box0, eps)
+    law = kernel.Law.from_scene(sc)
+    s = System(radii, law, pts, nrm, c)
+    E0 = sum(kernel.energies(s.contacts(x), law))
+
+    def relaxed(de):
+        A2, c2, x2 = geometry.deform(A, c, x, np.array(de), "slide")
+        s.set_walls(*geometry.walls(A2, c2), c2)
+        r = s.relax(x2, 1e-10, 500)
+        s.set_walls(pts, nrm, c)
+        return sum(kernel.energies(s.contacts(r.x.reshape(-1, 3)), law))
+
+    h = 1e-5
+    pure = np.diag([0.0, 0.0, h])
+    mixed = pure + h * np.array([[0, 1, 1], [1, 0, 1], [1, 1, 0]]) * 0.7
+    e_pure, e_mixed = relaxed(pure) - E0, relaxed(mixed) - E0
+    assert e_mixed == pytest.approx(e_pure, rel=1e-6)
+
+
+def _synthetic_table(params_list):
+    rows = []
+    for k, p in enumerate(params_list):
+        C = model.stiffness(model.TIParams(*p))
+        idx = {"C11": (0, 0), "C22": (1, 1), "C33": (2, 2), "C44": (3, 3), "C55": (4, 4),
+               "C66": (5, 5), "C12": (0, 1), "C13": (0, 2), "C23": (1, 2)}
+        row = {"step": 10 * (k + 1), "eps33": 0.1 * (k + 1), "flags": ""}
+        row.update({c: float(C[idx[c]]) for c in ORTHO9})
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def test_sensitivity_on_a_synthetic_record_with_known_parameters():
+    known = [(1e9, 2e8, -0.3, 0.4, 0.3), (2e9, 5e8, 0.2, -0.2, 0.5)]
+    table = sensitivity.study(_synthetic_table(known))
+    assert len(table) == len(known) * len(sensitivity.FACTORS)
+    assert list(table["factor"].unique()) == list(sensitivity.FACTORS)
+    for (step, g), p in zip(table.groupby("step"), known):
+        one = g[g["factor"] == 1.0].iloc[0]
+        for name, v in zip(PARAM_NAMES, p):
+            assert one[name] == pytest.approx(v, rel=1e-5, abs=1e-6), (step, name)
+        assert one["max_err"] < 1e-6
+        base = g[g["factor"] == 1.0].iloc[0]
+        for _, r in g.iterrows():
+            for c in sensitivity.SHEAR:
+                assert r[c] == pytest.approx(r["factor"] * base[c], rel=1e-12)
+        # a weaker shear stiffness cannot be fitted as well: the error grows as s falls
+        errs = g.sort_values("factor", ascending=False)["max_err"].to_numpy()
+        assert errs[-1] > 0.1 and errs[-1] >= errs[0]
+
+
+@pytest.mark.yade
+def test_yade_probe_modes_on_a_tiny_checkpoint(tmp_path, tiny_scene, tiny_packing):
+    """YADE (probe.py on a tiny checkpoint): the normal probe 33 is the same in both modes,
+    the slide shear probe 23 a small fraction of the tilt one."""
+    yade = require_yade()
+    pk = tmp_path / "packing.npz"
+    tiny_packing.save(pk)
+    k = tiny_scene.probe_steps()[0]
+    run = tmp_path / "yade"
+    subprocess.run([yade, "-n", "-x", str(REPO / "yade_scripts" / "compact.py"), "--scene",
+                    str(SCENES / "tiny.toml"), "--packing", str(pk), "--out", str(run),
+                    "--stop-after", str(k)], cwd=REPO, check=True, capture_output=True,
+                   timeout=600)
+    state = run / "state" / f"step_{k:04d}.yade.gz"
+    out = {}
+    for mode in ("tilt", "slide"):
+        path = tmp_path / f"{mode}.json"
+        subprocess.run([yade, "-n", "-x", str(REPO / "yade_scripts" / "probe.py"), "--scene",
+                        str(SCENES / "tiny.toml"), "--state", str(state), "--out", str(path),
+                        "--probes", "33,23", "--shear-mode", mode, "--quiet"], cwd=REPO,
+                       check=True, capture_output=True, timeout=600)
+        data = json.loads(path.read_text())
+        assert data["shear_mode"] == mode
+        out[mode] = data
+    def curvature(data, probe):
+        # (dW+ + dW-) / 2 = 1/2 g C g: C33 for 33 (g3 = h), C44 for 23 (g4 = 2h)
+        E0, V = data["base"]["energy"], data["base"]["volume"]
+        rows = [r for r in data["rows"] if r["probe"] == probe]
+        h = max(abs(float(rows[0][c])) for c in ("de33", "de23"))
+        dw = sum((r["energy"] - E0) / V for r in rows) / 2
+        return 2 * dw / h ** 2 / (1 if probe == "33" else 4)
+
+    for a, b in zip(out["tilt"]["rows"], out["slide"]["rows"]):
+        if a["probe"] == "33":
+            assert a["energy"] == pytest.approx(b["energy"], rel=1e-12)
+    assert curvature(out["slide"], "33") == pytest.approx(curvature(out["tilt"], "33"), rel=1e-9)
+    c44_t, c44_s = curvature(out["tilt"], "23"), curvature(out["slide"], "23")
+    assert c44_t > 0
+    assert abs(c44_s) < YADE_SLIDE_FRACTION * c44_t, (c44_s, c44_t)
+
+# YADE's relaxations stop at a residual of 1e-5 (scene yade.tolerance), so a slide probe
+# returns to the equilibrium only to that accuracy: a looser bound than pma's.
+YADE_SLIDE_FRACTION = 0.05
