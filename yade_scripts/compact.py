@@ -3,7 +3,8 @@
 Run (what ``make compact ENGINE=yade`` does)::
 
     yade -n -x [-jN] yade_scripts/compact.py --scene scenes/<s>.toml \
-        --packing runs/<s>/packing.npz --out runs/<s>/yade [--threads N]
+        --packing runs/<s>/packing.npz --out runs/<s>/yade [--threads N] \
+        [--probe-executor serial|local|dask] [--probe-workers N] [--scheduler tcp://host:port]
 
 Arguments after the script name reach ``sys.argv`` unchanged under ``yade -x``.
 The number of OpenMP threads is fixed when YADE starts: if ``--threads`` (or,
@@ -20,6 +21,19 @@ converged = 0).  At a probe point (``scene.probe_steps()``) the state is
 saved, every perturbation of the probe set is applied at +h (and -h for the
 central scheme) to box and particles, relaxed, recorded in probes.csv and the
 state restored.
+
+Parallel probes (``--probe-executor``; ``make compact EXECUTOR=... WORKERS=...
+SCHEDULER=...``): 'serial' (the default here) relaxes the probes in this
+YADE, one after the other; 'local' runs each (perturbation, sign) as its own
+``yade -n -x -j1 yade_scripts/probe.py --probes NAME --sign S`` process
+loading the probe point's checkpoint, ``--probe-workers`` at a time (default:
+all cores; a thread pool of this YADE's standard-library python,
+gma.parallel); 'dask' hands the same tasks to the venv's python
+(``--probe-python``, default .venv/bin/python), which sends them to the Dask
+scheduler ``--scheduler`` (``python -m gma.parallel yade-probes``; YADE's
+python has no dask).  The scheduler is contacted before anything is
+simulated.  The rows are written in the probe-set order whatever order the
+tasks finish in, and a task whose yade dies is run again.
 
 Order of writes per step: contacts npz (step 0 and probe points), probe rows,
 checkpoint state/step_NNNN.yade.gz, then the steps.csv row, which commits the
@@ -51,6 +65,17 @@ def parse(argv):
     p.add_argument("--threads", type=int, default=None,
                    help="OpenMP threads (default: scene.yade.threads); YADE is restarted with -jN "
                         "if it runs with another count")
+    p.add_argument("--probe-executor", default="serial", choices=("serial", "local", "dask"),
+                   help="where the probe relaxations run (module docstring; default serial)")
+    p.add_argument("--probe-workers", type=int, default=None,
+                   help="parallel probe tasks (default: all cores)")
+    p.add_argument("--scheduler", default="",
+                   help="Dask scheduler address for --probe-executor dask (none: a LocalCluster "
+                        "per probe point)")
+    p.add_argument("--probe-python", default="",
+                   help="python with dask for --probe-executor dask (default: .venv/bin/python)")
+    p.add_argument("--probe-threads", type=int, default=1,
+                   help="OpenMP threads of each probe task's yade (default 1)")
     p.add_argument("--stop-after", type=int, default=None,
                    help="stop (exit 0, no 'complete') after committing this step (tests, studies)")
     p.add_argument("--debug-dt-factor", type=float, default=None,
@@ -99,6 +124,65 @@ def timings(prev, seconds, relax, probes, dem_steps):
     return out
 
 
+def probe_python(args):
+    if args.probe_python:
+        return args.probe_python
+    venv = os.path.join(REPO, ".venv", "bin", "python")
+    return venv if os.path.exists(venv) else "python3"
+
+
+def check_dask(args):
+    """Contact the Dask scheduler through the venv's python; exit 2 before any work if it fails."""
+    import subprocess
+    if not args.scheduler:
+        return
+    cmd = [probe_python(args), "-m", "gma.parallel", "check", "--scheduler", args.scheduler]
+    r = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
+    if r.returncode != 0:
+        fail(2, f"--probe-executor dask: {(r.stderr or r.stdout).strip()} "
+                f"(checked with {' '.join(cmd)})")
+    print(f"compact.py: {r.stdout.strip()}", flush=True)
+
+
+def parallel_probes(args, executor, ck, k, names, scheme, where):
+    """The rows of a probe point from independent yade tasks (gma.parallel), in task order."""
+    import json
+    import subprocess
+    from gma import parallel
+    tasks = parallel.yade_probe_tasks(args.scene, ck, k, names, scheme,
+                                      threads=args.probe_threads)
+    t0 = time.time()
+    if args.probe_executor == "local":
+        try:
+            rows = executor.map(parallel.yade_probe_task, tasks)
+        except parallel.TaskError as exc:
+            fail(3, f"{where}: {exc}; the record is intact up to step {k - 1}")
+    else:
+        tpath = os.path.join(os.path.dirname(ck), f".probe_tasks_{k:04d}.json")
+        rpath = os.path.join(os.path.dirname(ck), f".probe_rows_{k:04d}.json")
+        with open(tpath, "w") as fh:
+            json.dump(tasks, fh)
+        cmd = [probe_python(args), "-m", "gma.parallel", "yade-probes", "--tasks", tpath,
+               "--out", rpath, "--executor", "dask"]
+        if args.scheduler:
+            cmd += ["--scheduler", args.scheduler]
+        if args.probe_workers:
+            cmd += ["--workers", str(args.probe_workers)]
+        r = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
+        if r.returncode != 0:
+            fail(3 if r.returncode == 3 else 2,
+                 f"{where}: dask probes failed: {(r.stderr or r.stdout).strip()[-2000:]}; the "
+                 f"record is intact up to step {k - 1}")
+        with open(rpath) as fh:
+            rows = json.load(fh)
+        os.unlink(tpath)
+        os.unlink(rpath)
+    print(f"  {where}: {len(rows)} probes as {args.probe_executor} tasks in "
+          f"{time.time() - t0:.1f} s ({sum(r['seconds'] for r in rows):.1f} s of relaxation)",
+          flush=True)
+    return rows
+
+
 def main(argv):
     args = parse(argv)
     from gma import geometry, record
@@ -129,6 +213,13 @@ def main(argv):
         if not reexec_with_threads(threads):
             print(f"compact.py: warning: running with {O.numThreads} threads ({threads} wanted)",
                   flush=True)
+
+    executor = None
+    if args.probe_executor == "local":
+        from gma import parallel
+        executor = parallel.make_executor("local", args.probe_workers, threads=True)
+    elif args.probe_executor == "dask":
+        check_dask(args)
 
     path = sc.compaction_steps()
     probe_steps = set(sc.probe_steps())
@@ -216,14 +307,20 @@ def main(argv):
             n_probed += 1
             probed_here += 1
             tp = time.time()
-            try:
-                yadelib.run_probes(sim, ck, k, perturbations, sc.probes.magnitude, sc.probes.scheme,
-                                   sc.probes.shear_mode,
-                                   f"probe point {n_probed} of {n_probe_pts} (step {k})",
-                                   on_row=lambda row: rec.append_probes([row]),
-                                   progress=lambda m: print(m, flush=True))
-            except yadelib.Divergence as exc:
-                fail(3, f"{exc}; the record is intact up to step {k - 1}")
+            where_p = f"probe point {n_probed} of {n_probe_pts} (step {k})"
+            if args.probe_executor == "serial":
+                try:
+                    yadelib.run_probes(sim, ck, k, perturbations, sc.probes.magnitude,
+                                       sc.probes.scheme, sc.probes.shear_mode, where_p,
+                                       on_row=lambda row: rec.append_probes([row]),
+                                       progress=lambda m: print(m, flush=True))
+                except yadelib.Divergence as exc:
+                    fail(3, f"{exc}; the record is intact up to step {k - 1}")
+            else:
+                rec.append_probes(parallel_probes(args, executor, os.fspath(ck), k,
+                                                  [n for n, _ in perturbations], sc.probes.scheme,
+                                                  where_p))
+                sim.load(ck)  # as the serial loop ends: the next step starts from the checkpoint
             probe_s = time.time() - tp
             t_probe += probe_s
         row = yadelib.step_row(k, eps, A1, st.q, {

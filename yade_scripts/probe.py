@@ -3,7 +3,7 @@
     yade -n -x yade_scripts/probe.py --scene scenes/<s>.toml \
         --state runs/<s>/yade/state/step_NNNN.yade.gz --out probes.json \
         [--probes 33,11+22] [--magnitudes 1e-5,1e-4,1e-3] [--scheme central|one-sided] \
-        [--yade tolerance=1e-7 --yade damping=0.3 ...]
+        [--sign 1|-1] [--yade tolerance=1e-7 --yade damping=0.3 ...]
 
 Loads the checkpoint (a state written by compact.py), measures the base
 state, then runs yadelib.run_probes for each magnitude exactly as compact.py
@@ -12,6 +12,10 @@ overrides a ``[yade]`` setting of the scene (the checkpoint's own damping and
 time-step safety are replaced by the scene's).  Writes JSON: the base state
 (energy J, volume m^3, wall stress Pa, residual), the rows, the settings and
 the seconds spent.  Nothing is written to the run record.
+
+``--probes NAME --sign S`` is one independent probe task of a probe point
+(gma.parallel.yade_probe_task, what compact.py's parallel probes run): its one
+row equals the row compact.py's serial loop writes for that probe.
 """
 import argparse
 import json
@@ -44,6 +48,8 @@ def main(argv):
     p.add_argument("--magnitudes", default="", help="comma-separated h (default: the scene's)")
     p.add_argument("--scheme", default="", help="central or one-sided (default: the scene's)")
     p.add_argument("--shear-mode", default="", help="tilt or slide (default: the scene's)")
+    p.add_argument("--sign", type=int, choices=(1, -1), default=None,
+                   help="only this side of each perturbation (default: the scheme's signs)")
     p.add_argument("--yade", action="append", default=[], metavar="KEY=VALUE",
                    help="override a [yade] setting of the scene")
     p.add_argument("--rate-steps", type=int, default=0,
@@ -94,7 +100,8 @@ def main(argv):
     for h in mags:
         rows = yadelib.run_probes(sim, args.state, step, [(n, pset[n]) for n in names], h, scheme,
                                   shear_mode, f"h = {h:g}",
-                                  progress=None if args.quiet else (lambda m: print(m, flush=True)))
+                                  progress=None if args.quiet else (lambda m: print(m, flush=True)),
+                                  signs=(args.sign,) if args.sign else None)
         out["rows"] += rows
     if args.rate_steps:
         sim.load(args.state)

@@ -530,7 +530,7 @@ def probe_signs(scheme: str) -> tuple[int, ...]:
 
 
 def run_probes(sim: Sim, checkpoint, step: int, perturbations, magnitude: float, scheme: str,
-               shear_mode: str, where: str, on_row=None, progress=print) -> list[dict]:
+               shear_mode: str, where: str, on_row=None, progress=print, signs=None) -> list[dict]:
     """Probe the state saved in ``checkpoint``: each perturbation, each sign, relaxed.
 
     perturbations: [(name, unit tensor components (6,))]; each is applied as
@@ -539,15 +539,18 @@ def run_probes(sim: Sim, checkpoint, step: int, perturbations, magnitude: float,
     scene.yade.affine_premap, to the particles, then relaxed.  The state is
     reloaded from the checkpoint before each probe and at the end.  Returns
     the probes.csv rows; ``on_row(row)`` is called as each one completes.
+    ``signs``: only these signs (default: those of the scheme; probe.py --sign
+    runs one side as an independent task, gma.parallel).
     """
     from gma.conventions import STRAIN_COLUMNS, strain_tensor
 
     rows = []
-    total = len(perturbations) * len(probe_signs(scheme))
+    signs = tuple(signs) if signs else probe_signs(scheme)
+    total = len(perturbations) * len(signs)
     done = 0
     t_start = time.time()
     for name, unit in perturbations:
-        for sign in probe_signs(scheme):
+        for sign in signs:
             t0 = time.time()
             sim.load(checkpoint)
             A0, c0 = sim.A, sim.c
