@@ -506,6 +506,23 @@ def _study_section(doc: Doc, sr: SceneRuns, out_dir: Path):
              _g(r["err_C"], 3), _g(r["err_params"], 3), "*" if i in front else ""]
             for i, r in s.sort_values(["engine", "knob", "seconds"]).iterrows()]
     doc.table(["engine", "knob", "value", "seconds", "err_C", "err_params", "front"], rows)
+    if "probe_points" in s.columns:
+        doc.p(f"`gma.study` (mode {s['mode'].iloc[0] if 'mode' in s else '?'}): seconds = wall "
+              "seconds of measuring C at one probe point (mean over the probe points "
+              f"{', '.join(dict.fromkeys(s['probe_points'].astype(str)))} = eps33 "
+              f"{', '.join(dict.fromkeys(s['eps33'].astype(str)))}); errors = the worst over "
+              "them, against the exact Hessian tangent of the same configuration relaxed to "
+              "1e-11 (and its fit); one knob changed at a time from the scene's settings.")
+    if "recommended" in s.columns:
+        rec = s[pd.to_numeric(s["recommended"], errors="coerce").fillna(0) == 1]
+        if len(rec):
+            doc.p("Recommended setting per engine (per knob the cheapest value meeting err_C <= "
+                  f"{_g(rec['target_C'].iloc[0]) if 'target_C' in rec else '?'} and err_params <= "
+                  f"{_g(rec['target_params'].iloc[0]) if 'target_params' in rec else '?'}, "
+                  "combined and measured again):")
+            doc.ul([f"{r['engine']}: `{r['setting']}`: err_C {_g(r['err_C'], 3)}, err_params "
+                    f"{_g(r['err_params'], 3)}, {_seconds(r['seconds'])} per probe point"
+                    for _, r in rec.iterrows()])
     path = figs.fig_pareto(s, out_dir / FIGURE_FILES["pareto"])
     doc.fig(path, "What accuracy costs: seconds against error, log-log; lines join the Pareto "
                   "front of each engine.")

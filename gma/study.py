@@ -52,7 +52,9 @@ err_C <= target_C and err_params <= target_params, the one with the lowest
 err_C among those within TIE (15 %) of the cheapest; if no value meets the
 targets, the most accurate one.  The knobs' choices combined are run once
 more (knob ``recommended``), so the recommended setting is measured, not
-inferred.
+inferred.  pma's ``probes`` knob is left out of the combination: 'hessian'
+is the reference itself (exact, and the cheapest); the combination is that
+of the relaxed probes, which ``make fit`` uses and which cross-check YADE.
 
 Files (reports/<scene>/): ``study.csv`` (one row per engine, knob and value;
 columns STUDY_COLUMNS then the extras), ``study_points.csv`` (one row per
@@ -110,7 +112,7 @@ MODES = {
         "points": ("densest",),
         "yade": {"tolerance": [1e-3], "scheme": ["one-sided"], "magnitude": [1e-3]},
         "pma": {"tolerance": [1e-5], "magnitude": [1e-3], "probes": ["hessian"]},
-        "recommended": False,
+        "recommended": True,
     },
 }
 YADE_KNOBS = ("tolerance", "damping", "magnitude", "scheme", "threads")
@@ -328,11 +330,23 @@ class PmaPoint:
             info["seconds"] += time.perf_counter() - t0
             result = tan.hessian
         if kind in ("relax", "both"):
+            from gma.pma.minimize import Factor, _block_shifts
+            t0 = time.perf_counter()
+            # the factorisation the driver has from the probe point's own relaxation
+            # (relax_probes reuses it); counted in the seconds here
+            xf = self.x.ravel()
+            newton, weak = self.system.split(xf)
+            solve = newton | weak
+            H = self.system.hess(xf, solve)
+            fac = Factor(H, solve, 0.0,
+                         _block_shifts(H, weak[solve], 3, 1e-3) if weak.any() else None)
+            fac = fac if fac.positive_definite else None
+            info["seconds"] += time.perf_counter() - t0
             sc = self.scene.with_changes(
                 probes={"magnitude": float(setting["magnitude"]), "scheme": setting["scheme"]},
                 pma={"tolerance": float(setting["tolerance"])})
             t0 = time.perf_counter()
-            rows = relax_probes(self.system, self.A, self.c, self.x, self.step, sc)
+            rows = relax_probes(self.system, self.A, self.c, self.x, self.step, sc, factor=fac)
             info["seconds"] += time.perf_counter() - t0
             info["iterations"] = int(sum(r["iterations"] for r in rows))
             info["n_not_converged"] = int(sum(1 for r in rows if r["flag"]))
@@ -392,7 +406,9 @@ def recommend(table: pd.DataFrame, engine: str, baseline: dict, target_c=TARGET_
               target_params=TARGET_PARAMS) -> dict:
     """The recommended value per knob (module docstring) -> setting dict."""
     best = dict(baseline)
-    g = table[(table["engine"] == engine) & (table["knob"] != "recommended")]
+    # pma's 'probes' knob is stated apart: 'hessian' is the reference itself (exact and
+    # cheapest); the combined recommendation is that of the relaxed probes make fit uses
+    g = table[(table["engine"] == engine) & ~table["knob"].isin(("recommended", "probes"))]
     for knob, gk in g.groupby("knob", sort=False):
         ok = gk[(gk["err_C"] <= target_c) & (gk["err_params"] <= target_params)]
         if ok.empty:
