@@ -137,7 +137,7 @@ def test_resume_after_sigkill_mid_probe_equals_uninterrupted(tiny_run, tiny_scen
                                                             tiny_packing_file, tmp_path):
     out = tmp_path / "pma"
     cmd = [sys.executable, "-m", "gma.pma", "compact", str(REPO / "scenes" / "tiny.toml"),
-           "--packing", str(tiny_packing_file), "--out", str(out), "-v"]
+           "--packing", str(tiny_packing_file), "--out", str(out), "--executor", "serial", "-v"]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             cwd=REPO, env=env)
@@ -158,6 +158,8 @@ def test_resume_after_sigkill_mid_probe_equals_uninterrupted(tiny_run, tiny_scen
     assert rec.steps["step"].max() == second_point - 1
     # resume
     res = subprocess.run(cmd[:-1], capture_output=True, text=True, cwd=REPO, timeout=300)
+    # (serial probes: a line per probe to kill on; the resumed run is serial too, so
+    # that it reuses the equilibrium factor exactly like the in-process reference run)
     assert res.returncode == 0, res.stderr
     assert "resuming" in res.stdout
     assert (out / "complete").exists()
