@@ -24,8 +24,8 @@ NORMAL = ("C11", "C22", "C33", "C12", "C13", "C23")
 SHEAR = ("C44", "C55", "C66")
 # Slide-mode shear components over tilt-mode C44 of the same jammed point.  The exact slide
 # tangent is zero (shearmodes docstring); relaxed probes return to the equilibrium, so the
-# measured ones are relaxation noise: measured |C| / C44_tilt ~ 1e-8 on tiny (pma), 1e-15 for
-# the tangent.  The bound is the issue's "small fraction".
+# measured ones are relaxation noise: measured |C| / C44_tilt ~ 1e-8 on tiny (pma; YADE,
+# relaxing to a residual of 1e-5, ~1e-6), 1e-15 for the tangent.  The bound is the issue's "small fraction".
 SLIDE_FRACTION = 1e-3
 TANGENT_FRACTION = 1e-9
 
@@ -171,45 +171,37 @@ def test_sensitivity_on_a_synthetic_record_with_known_parameters():
 
 
 @pytest.mark.yade
-def test_yade_probe_modes_on_a_tiny_checkpoint(tmp_path, tiny_scene, tiny_packing):
-    """YADE (probe.py on a tiny checkpoint): the normal probe 33 is the same in both modes,
-    the slide shear probe 23 a small fraction of the tilt one."""
+def test_yade_slide_record_from_a_tiny_checkpoint(tmp_path, tiny_scene, tiny_packing):
+    """YADE: a short tiny run (one probe point at eps33 = 0.1, jammed), the slide record
+    derived from it through yade_scripts/probe.py, and probe.py's normal probe 33 in slide
+    mode against the record's tilt rows."""
     yade = require_yade()
     pk = tmp_path / "packing.npz"
     tiny_packing.save(pk)
-    k = tiny_scene.probe_steps()[0]
-    run = tmp_path / "yade"
+    sc = tiny_scene.with_changes(loading={"final_eps33": 0.1, "increment": 0.025,
+                                          "probe_eps33": [0.1]}, yade={"max_steps": 20000})
+    scene_path = tmp_path / "tiny.toml"
+    scene_path.write_text(shearmodes.scene_toml(sc))
+    tilt = tmp_path / "tiny" / "yade"
     subprocess.run([yade, "-n", "-x", str(REPO / "yade_scripts" / "compact.py"), "--scene",
-                    str(SCENES / "tiny.toml"), "--packing", str(pk), "--out", str(run),
-                    "--stop-after", str(k)], cwd=REPO, check=True, capture_output=True,
-                   timeout=600)
-    state = run / "state" / f"step_{k:04d}.yade.gz"
-    out = {}
-    for mode in ("tilt", "slide"):
-        path = tmp_path / f"{mode}.json"
-        subprocess.run([yade, "-n", "-x", str(REPO / "yade_scripts" / "probe.py"), "--scene",
-                        str(SCENES / "tiny.toml"), "--state", str(state), "--out", str(path),
-                        "--probes", "33,23", "--shear-mode", mode, "--quiet"], cwd=REPO,
-                       check=True, capture_output=True, timeout=600)
-        data = json.loads(path.read_text())
-        assert data["shear_mode"] == mode
-        out[mode] = data
-    def curvature(data, probe):
-        # (dW+ + dW-) / 2 = 1/2 g C g: C33 for 33 (g3 = h), C44 for 23 (g4 = 2h)
-        E0, V = data["base"]["energy"], data["base"]["volume"]
-        rows = [r for r in data["rows"] if r["probe"] == probe]
-        h = max(abs(float(rows[0][c])) for c in ("de33", "de23"))
-        dw = sum((r["energy"] - E0) / V for r in rows) / 2
-        return 2 * dw / h ** 2 / (1 if probe == "33" else 4)
-
-    for a, b in zip(out["tilt"]["rows"], out["slide"]["rows"]):
-        if a["probe"] == "33":
-            assert a["energy"] == pytest.approx(b["energy"], rel=1e-12)
-    assert curvature(out["slide"], "33") == pytest.approx(curvature(out["tilt"], "33"), rel=1e-9)
-    c44_t, c44_s = curvature(out["tilt"], "23"), curvature(out["slide"], "23")
-    assert c44_t > 0
-    assert abs(c44_s) < YADE_SLIDE_FRACTION * c44_t, (c44_s, c44_t)
-
-# YADE's relaxations stop at a residual of 1e-5 (scene yade.tolerance), so a slide probe
-# returns to the equilibrium only to that accuracy: a looser bound than pma's.
-YADE_SLIDE_FRACTION = 0.05
+                    str(scene_path), "--packing", str(pk), "--out", str(tilt)], cwd=REPO,
+                   check=True, capture_output=True, timeout=600)
+    slide = shearmodes.derive(tilt, yade=yade, log=lambda line: None)
+    a, b = _measured(tilt), _measured(slide)
+    k = sc.probe_steps()[0]
+    for c in NORMAL:
+        assert b.loc[k, c] == pytest.approx(a.loc[k, c], rel=1e-12)
+    ref = float(a.loc[k, "C44"])
+    assert ref > 0
+    for c in SHEAR:
+        assert abs(float(b.loc[k, c])) < SLIDE_FRACTION * ref, (c, b.loc[k, c], ref)
+    # the normal probe itself, run again in slide mode, repeats the tilt record's rows
+    out = tmp_path / "slide33.json"
+    subprocess.run([yade, "-n", "-x", str(REPO / "yade_scripts" / "probe.py"), "--scene",
+                    str(scene_path), "--state", str(tilt / "state" / f"step_{k:04d}.yade.gz"),
+                    "--out", str(out), "--probes", "33", "--shear-mode", "slide", "--quiet"],
+                   cwd=REPO, check=True, capture_output=True, timeout=600)
+    rows = json.loads(out.read_text())["rows"]
+    rec = read_record(tilt).probes.set_index(["probe", "sign"])
+    for r in rows:
+        assert r["energy"] == pytest.approx(float(rec.loc[("33", r["sign"]), "energy"]), rel=1e-12)
