@@ -223,7 +223,7 @@ class LocalExecutor(Executor):
                     return fn(task)
                 pool = self._pool(fresh=attempt > 0 and lost is not None)
                 return self._submit(pool, fn, task).result()
-            except cf.process.BrokenProcessPool as exc:
+            except cf.BrokenExecutor as exc:  # BrokenProcessPool: the worker process died
                 lost = exc
             except TaskLost as exc:
                 lost = exc
@@ -418,6 +418,14 @@ def yade_probe_task(task: dict) -> dict:
     row = rows[0]
     row["step"] = int(task["step"])
     return row
+
+
+def selftest_task(task: dict):
+    """A cheap task for the tests: sleeps task['sleep'] s, returns (task['x'], pid)."""
+    time.sleep(float(task.get("sleep", 0.0)))
+    if task.get("fail"):
+        raise ValueError(f"task {task_key(task)} fails on purpose")
+    return task["x"], os.getpid()
 
 
 def _cli(argv=None) -> int:
