@@ -24,7 +24,6 @@ Nothing is asserted (speed is measured, not tested).
 from __future__ import annotations
 
 import argparse
-import csv
 import sys
 import time
 from pathlib import Path
@@ -34,11 +33,13 @@ import pandas as pd
 
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "benchmarks"))
 
 from gma import fit as F  # noqa: E402
 from gma import model  # noqa: E402
 from gma import fitrun, probes  # noqa: E402
 from gma.record import STEP_COLUMNS  # noqa: E402
+from common import write_csv  # noqa: E402
 
 
 def path_params(n: int) -> list:
@@ -124,10 +125,7 @@ def main(argv=None) -> int:
         rows.append({"set": name, "points": len(items), "seconds": best, "cpu_seconds": cpu,
                      "ms_per_point": 1e3 * cpu / len(items), "exact": info["exact"]})
     if args.csv:
-        with open(args.csv, "w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-            w.writeheader()
-            w.writerows(rows)
+        write_csv(args.csv, rows)
     return 0
 
 

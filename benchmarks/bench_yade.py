@@ -28,8 +28,10 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "benchmarks"))
 
 from gma import scene as scene_mod  # noqa: E402
+from common import write_csv  # noqa: E402
 
 
 def variant(scene_path: Path, work: Path) -> tuple[Path, float]:
@@ -125,10 +127,7 @@ def main(argv=None) -> int:
                   f"{res['seconds_per_probe_point']:.1f} s per probe point of {len(rows)} probes",
                   flush=True)
     if args.csv:
-        with open(args.csv, "w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=list(results[0]))
-            w.writeheader()
-            w.writerows(results)
+        write_csv(args.csv, results)
     return 0
 
 

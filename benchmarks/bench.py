@@ -1,0 +1,213 @@
+"""`make bench`: speed figures of both engines and of the parallel probes, by packing size.
+
+    .venv/bin/python benchmarks/bench.py [--sizes tiny,small,paper,15000] [--yade tiny,small]
+        [--workers 1,2] [--csv runs/bench/bench.csv] [--quick]
+
+In-house engine (gma.pma), for each size (a scene name, or a sphere count: the
+paper scene with that many spheres, same density and material): the packing,
+a coarse compaction to eps33 = 0.10 (increments of 0.02), then at that state
+kernel evaluations/s (energy + gradient), and one probe point (the scene's
+probe set and scheme) relaxed serially in this process and as tasks on a local
+pool (gma.parallel) of each --workers count: seconds per probe point, probe
+relaxations/s, and the speed-up of the pool over one worker.
+
+YADE, for each --yade scene: benchmarks/bench_yade.py (its shortened compaction
+to the second probe point, then DEM steps/s and seconds per probe with -j1),
+then that checkpoint's probe point as independent `yade probe.py` tasks on a
+local pool of each --workers count (seconds per probe point, speed-up).
+
+Growth with N: for each figure, the exponent a of figure ~ N^a fitted (least
+squares in log-log) over the sizes measured, printed and written as rows with
+scene = 'growth'.  All rows go to --csv (long format: engine, scene,
+particles, figure, value).  Nothing is asserted.  The machine is shared: the
+1- and 2-worker runs are measured one after the other in the same run, so
+their ratio is the figure to compare; absolute seconds vary with the load.
+
+--quick: sizes tiny,small and YADE tiny only (a couple of minutes); the
+default takes about 15-25 minutes on 2 cores (paper and 15,000 spheres).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "benchmarks"))
+
+from common import write_csv  # noqa: E402
+from gma import geometry, parallel, scene as scene_mod  # noqa: E402
+from gma.conventions import PROBE_SETS  # noqa: E402
+from gma.packing import load_packing, packing_for_scene  # noqa: E402
+from gma.pma import driver, kernel  # noqa: E402
+from gma.pma.system import System  # noqa: E402
+
+EPS = 0.10
+INCREMENT = 0.02
+
+
+def size_scene(size: str):
+    if size.isdigit():
+        return scene_mod.load(REPO / "scenes" / "paper.toml").with_changes(
+            scene={"name": f"paper-n{size}"}, particles={"count": int(size)})
+    return scene_mod.load(REPO / "scenes" / f"{size}.toml")
+
+
+def packing(sc):
+    p = REPO / "runs" / sc.name / "packing.npz"
+    if p.exists():
+        pk = load_packing(p)
+        if len(pk.radii) == sc.particles.count:
+            return pk
+    return packing_for_scene(sc)
+
+
+def bench_pma(size: str, workers: list[int], log) -> list[dict]:
+    sc = size_scene(size)
+    n = sc.particles.count
+    t = time.perf_counter()
+    pk = packing(sc)
+    t_pack = time.perf_counter() - t
+    law = kernel.Law.from_scene(sc)
+    A_prev, c_prev, pts, nrm = driver._die(sc.box0, 0.0)
+    s = System(pk.radii, law, pts, nrm, c_prev)
+    x = pk.positions.copy()
+    r = None
+    t = time.perf_counter()
+    for k in range(1, int(round(EPS / INCREMENT)) + 1):
+        e = round(k * INCREMENT, 12)
+        A, c, pts, nrm = driver._die(sc.box0, e)
+        x = driver._premap(A_prev, c_prev, x, A, c)
+        s.set_walls(pts, nrm, c)
+        r = s.relax(x, sc.pma.tolerance, sc.pma.max_iterations,
+                    first_order_until=driver.FIRST_ORDER_UNTIL)
+        x = r.x.reshape(-1, 3)
+        A_prev, c_prev = A, c
+    t_comp = time.perf_counter() - t
+    xf = x.ravel()
+    n_eval = 20
+    t = time.perf_counter()
+    for k in range(n_eval):
+        s.fun(xf + (k + 1) * 1e-15 * s.radius)
+    evals = n_eval / (time.perf_counter() - t)
+    n_probes = len(PROBE_SETS[sc.probes.set]) * len(driver.probe_signs(sc.probes.scheme))
+    out = {"kernel_evals_per_s": evals, "packing_s": t_pack, "compaction_s": t_comp}
+    t = time.perf_counter()
+    rows_serial = driver.relax_probes(s, A, c, x, 1, sc, factor=r.factor)
+    out["probe_point_s_serial"] = time.perf_counter() - t
+    for w in workers:
+        with parallel.make_executor("local", workers=w) as ex:
+            ex.map(parallel.selftest_task, [{"key": f"warm{i}", "x": i} for i in range(w)])
+            t = time.perf_counter()
+            rows = driver.relax_probes(s, A, c, x, 1, sc, executor=ex)
+            out[f"probe_point_s_{w}w"] = time.perf_counter() - t
+        dev = max(abs(a["energy"] - b["energy"]) / max(abs(a["energy"]), 1e-300)
+                  for a, b in zip(rows_serial, rows))
+        out[f"max_rel_energy_diff_{w}w"] = dev
+    out["probe_relaxations_per_s"] = n_probes / out["probe_point_s_serial"]
+    if 1 in workers:
+        for w in workers:
+            if w != 1:
+                out[f"speedup_{w}w_over_1w"] = out["probe_point_s_1w"] / out[f"probe_point_s_{w}w"]
+    log(f"pma {sc.name} ({n} spheres, eps33 {EPS}): "
+        + ", ".join(f"{k} = {v:.4g}" for k, v in out.items()))
+    return [{"engine": "pma", "scene": sc.name, "particles": n, "probes": n_probes,
+             "figure": k, "value": v} for k, v in out.items()]
+
+
+def bench_yade(name: str, workers: list[int], log, work: Path) -> list[dict]:
+    import csv
+    import bench_yade as by
+    tmp = work / f"{name}_bench_yade.csv"
+    by.main(["--scenes", name, "--threads", "1", "--work", str(work), "--csv", str(tmp)])
+    with open(tmp) as fh:
+        res = list(csv.DictReader(fh))[0]
+    vpath = work / f"{name}_bench.toml"
+    sc = scene_mod.load(vpath)
+    last = len(sc.compaction_steps()) - 1
+    ck = work / f"{name}_bench_run" / "state" / f"step_{last:04d}.yade.gz"
+    n = int(res["particles"])
+    out = {"dem_steps_per_s": float(res["dem_steps_per_s"]),
+           "seconds_per_probe": float(res["seconds_per_probe"]),
+           "probe_point_s_serial": float(res["seconds_per_probe_point"]),
+           "median_steps_per_probe": float(res["median_steps_per_probe"])}
+    names = [p for p, _ in PROBE_SETS[sc.probes.set]]
+    tasks = parallel.yade_probe_tasks(vpath, ck, last, names, sc.probes.scheme)
+    for w in workers:
+        with parallel.make_executor("local", workers=w, threads=True) as ex:
+            t = time.perf_counter()
+            ex.map(parallel.yade_probe_task, tasks)
+            out[f"probe_point_s_{w}w"] = time.perf_counter() - t
+    out["probe_relaxations_per_s"] = len(tasks) / out["probe_point_s_serial"]
+    for w in workers:
+        if w != 1 and 1 in workers:
+            out[f"speedup_{w}w_over_1w"] = out["probe_point_s_1w"] / out[f"probe_point_s_{w}w"]
+    log(f"yade {name} ({n} spheres): " + ", ".join(f"{k} = {v:.4g}" for k, v in out.items()))
+    return [{"engine": "yade", "scene": name, "particles": n, "probes": len(tasks), "figure": k,
+             "value": v} for k, v in out.items()]
+
+
+def growth(rows: list[dict]) -> list[dict]:
+    """Exponent a of figure ~ N^a per engine and figure (two or more sizes, positive values)."""
+    out = []
+    for engine in sorted({r["engine"] for r in rows}):
+        figs = {}
+        for r in rows:
+            if r["engine"] == engine and r["value"] > 0 and not r["figure"].startswith("max_rel"):
+                figs.setdefault(r["figure"], []).append((r["particles"], r["value"]))
+        for fig, pts in figs.items():
+            if len({p for p, _ in pts}) < 2:
+                continue
+            lx = np.log([p for p, _ in pts])
+            ly = np.log([v for _, v in pts])
+            a = float(np.polyfit(lx, ly, 1)[0])
+            out.append({"engine": engine, "scene": "growth", "particles": "",
+                        "probes": "", "figure": fig, "value": a})
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sizes", default="tiny,small,paper,15000",
+                    help="pma sizes: scene names or sphere counts (paper scene with N spheres)")
+    ap.add_argument("--yade", default="tiny,small", help="YADE scenes ('' for none)")
+    ap.add_argument("--workers", default="1,2")
+    ap.add_argument("--csv", default=str(REPO / "runs" / "bench" / "bench.csv"))
+    ap.add_argument("--quick", action="store_true", help="sizes tiny,small; YADE tiny")
+    args = ap.parse_args(argv)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    if args.quick:
+        args.sizes, args.yade = "tiny,small", "tiny"
+    workers = [int(w) for w in args.workers.split(",") if w]
+    work = Path(args.csv).parent
+    work.mkdir(parents=True, exist_ok=True)
+
+    def log(line):
+        print(line, flush=True)
+
+    log(f"bench: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f} at start")
+    rows = []
+    for size in [s for s in args.sizes.split(",") if s]:
+        rows += bench_pma(size, workers, log)
+        write_csv(args.csv, rows + growth(rows))
+    for name in [s for s in args.yade.split(",") if s]:
+        rows += bench_yade(name, workers, log, work)
+        write_csv(args.csv, rows + growth(rows))
+    g = growth(rows)
+    write_csv(args.csv, rows + g)
+    log("growth with N (figure ~ N^a):")
+    for r in g:
+        log(f"  {r['engine']:4s} {r['figure']:28s} a = {r['value']:.2f}")
+    log(f"bench: load average {os.getloadavg()[0]:.2f} at the end; {args.csv}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
