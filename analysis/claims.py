@@ -455,6 +455,37 @@ def check_fit(run: EngineRun) -> Outcome:
     return Outcome(value, FAILS, f"{col} misses by {worst:.1%} > {FIT_TOL:.0%}")
 
 
+
+# --- used by the shear-mode comparison (analysis.shear_modes, issue 8) ------------------------
+def check_asymptote(run: EngineRun, name: str, target: float, tol: float) -> Outcome:
+    """One fabric parameter at the densest point against the paper's limit (no monotony)."""
+    f, miss = _fitted(run, (name,))
+    if miss:
+        return miss
+    v, e = float(f[name].iloc[-1]), float(f["eps33"].iloc[-1])
+    value = f"{name} = {v:.3f} at eps33 = {e:.3f}"
+    if e < 0.41 - STAGE_EPS_TOL:
+        return Outcome(value, UNTESTABLE, f"the run ends at eps33 = {e:.3f}, before 0.41")
+    if abs(v - target) > tol:
+        return Outcome(value, FAILS, f"{abs(v - target):.3f} from {target:.2f} (tolerance {tol})")
+    return Outcome(value, HOLDS, f"within {tol} of {target:.2f}")
+
+
+def check_shear_misfit(run: EngineRun) -> Outcome:
+    """The paper's 'some discrepancy in the fitting of the shear modulus': the fit misses a
+    measured shear component (C44, C55, C66) by more than FIT_TOL at some point."""
+    cols = [f"err_{c}" for c in ("C44", "C55", "C66")]
+    f, miss = _fitted(run, cols)
+    if miss:
+        return miss
+    err = f[cols].abs()
+    worst = float(err.to_numpy().max())
+    at = float(f["eps33"].to_numpy()[int(np.argmax(err.to_numpy().max(axis=1)))])
+    value = f"max shear fit error {_fmt(100 * worst, 3)} % (eps33 = {at:.3f})"
+    if worst > FIT_TOL:
+        return Outcome(value, HOLDS, f"above {FIT_TOL:.0%}: the fit misses the shear stiffness")
+    return Outcome(value, FAILS, f"within {FIT_TOL:.0%} at all {len(f)} points: no shear misfit")
+
 CLAIMS: tuple[Claim, ...] = (
     Claim("stress_work_conjugate",
           "sigma_33 from the particle-wall forces equals the derivative of the strain energy "

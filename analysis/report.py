@@ -659,6 +659,9 @@ def build_report(scene: str, runs=("runs",), out="reports") -> dict:
                  "Hessian tangent `hess_`, or the probe stiffness).")
     _affine_table(body, sr)
 
+    from analysis import shear_modes     # issue 8: tilt against slide shear probes
+    figures.update(shear_modes.section(body, scene, runs, out_dir))
+
     pareto = _study_section(body, sr, out_dir)
     if pareto is not None:
         figures["pareto"] = pareto
