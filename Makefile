@@ -2,6 +2,11 @@
 SCENE   ?= small
 ENGINE  ?= yade
 THREADS ?=
+# Probe relaxations (gma.parallel): serial | local (a pool of WORKERS, default all cores) | dask
+# (SCHEDULER=tcp://host:port, or a LocalCluster of WORKERS processes when empty).
+EXECUTOR  ?= local
+WORKERS   ?=
+SCHEDULER ?=
 PYTHON  := .venv/bin/python
 RUN     := runs/$(SCENE)
 SUDO    := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
@@ -11,17 +16,18 @@ VENV_STAMP := .venv/.installed
 YADE_STAMP := .venv/.yade-checked
 
 .PHONY: help setup setup-python setup-yade packing compact fit report report-only shear-modes study bench \
-        test test-fast clean clean-runs
+        ensemble test test-fast clean clean-runs
 .DELETE_ON_ERROR:
 
 help:
 	@echo "make report  [SCENE=small]           compact (both engines) -> fit -> report"
-	@echo "make compact [SCENE=small] [ENGINE=yade|pma] [THREADS=n]"
+	@echo "make compact [SCENE=small] [ENGINE=yade|pma] [THREADS=n] [EXECUTOR=serial|local|dask] [WORKERS=n] [SCHEDULER=tcp://host:port]"
+	@echo "make ensemble SCENE=tiny SEEDS=\"1 2 3\" [SIZES=\"150 300\"] [ENGINE=pma|yade]  seeds and sizes, fitted and aggregated"
 	@echo "make fit     [SCENE=small] [ENGINE=yade|pma]"
 	@echo "make report-only [SCENE=small]       the report from whatever records exist now"
 	@echo "make shear-modes [SCENE=small] [ENGINE=yade|pma]  the run with slide-mode shear probes"
 	@echo "make study   [SCENE=small]           what accuracy costs in time"
-	@echo "make bench                           speed figures (printed and CSV)"
+	@echo "make bench [BENCH=quick]             speed figures (printed and runs/bench/bench.csv)"
 	@echo "make test                            the whole test suite (what CI runs)"
 	@echo "make packing [SCENE=small]           the initial packing runs/<scene>/packing.npz"
 	@echo "make setup                           venv from pyproject.toml, Debian's yade if missing"
@@ -33,7 +39,7 @@ setup-python: $(VENV_STAMP)
 $(VENV_STAMP): pyproject.toml
 	@test -x $(PYTHON) || { echo "setup: creating .venv"; python3 -m venv .venv; }
 	@echo "setup: installing the pinned Python dependencies into .venv"
-	@$(PYTHON) -m pip install --quiet --disable-pip-version-check -e ".[test]"
+	@$(PYTHON) -m pip install --quiet --disable-pip-version-check -e ".[test,parallel]"
 	@touch $@
 
 setup-yade: $(YADE_STAMP)
@@ -58,9 +64,12 @@ compact: $(RUN)/$(ENGINE)/complete
 $(RUN)/yade/complete: scenes/$(SCENE).toml $(RUN)/packing.npz | $(YADE_STAMP)
 	$(YADE) -n -x $(if $(THREADS),-j$(THREADS)) yade_scripts/compact.py \
 	  --scene scenes/$(SCENE).toml --packing $(RUN)/packing.npz --out $(RUN)/yade \
-	  $(if $(THREADS),--threads $(THREADS))
+	  $(if $(THREADS),--threads $(THREADS)) --probe-executor $(EXECUTOR) \
+	  $(if $(WORKERS),--probe-workers $(WORKERS)) $(if $(SCHEDULER),--scheduler $(SCHEDULER))
 $(RUN)/pma/complete: scenes/$(SCENE).toml $(RUN)/packing.npz | $(VENV_STAMP)
-	$(PYTHON) -m gma.pma compact scenes/$(SCENE).toml --packing $(RUN)/packing.npz --out $(RUN)/pma
+	OMP_NUM_THREADS=1 $(PYTHON) -m gma.pma compact scenes/$(SCENE).toml --packing $(RUN)/packing.npz \
+	  --out $(RUN)/pma --executor $(EXECUTOR) $(if $(WORKERS),--workers $(WORKERS)) \
+	  $(if $(SCHEDULER),--scheduler $(SCHEDULER))
 
 fit: $(RUN)/$(ENGINE)/fit.csv
 $(RUN)/%/fit.csv: $(RUN)/%/complete | $(VENV_STAMP)
@@ -91,6 +100,24 @@ shear-modes: runs/$(SCENE)-$(SHEAR_MODE)/$(ENGINE)/fit.csv
 runs/$(SCENE)-$(SHEAR_MODE)/$(ENGINE)/fit.csv: $(RUN)/$(ENGINE)/complete | $(VENV_STAMP)
 	$(PYTHON) -m gma shear-modes $(RUN)/$(ENGINE) --mode $(SHEAR_MODE)
 	$(PYTHON) -m gma fit runs/$(SCENE)-$(SHEAR_MODE)/$(ENGINE)
+
+# Ensembles (gma.ensemble): the study over seeds and packing sizes, each member in
+# runs/<scene>-seed<s>[-n<N>]/ with its own scene.toml, fitted; the seed bands go into the
+# report, the size effect into reports/<scene>/size_effect.{md,csv,png}.
+SEEDS ?= 1 2 3
+SIZES ?=
+ensemble: | $(VENV_STAMP)
+	OMP_NUM_THREADS=1 $(PYTHON) -m gma.ensemble $(SCENE) --seeds "$(SEEDS)" --sizes "$(SIZES)" \
+	  --engine $(if $(filter command line,$(origin ENGINE)),$(ENGINE),pma) --executor $(EXECUTOR) \
+	  $(if $(WORKERS),--workers $(WORKERS)) $(if $(SCHEDULER),--scheduler $(SCHEDULER)) \
+	  --runs runs --reports reports
+
+# Speed figures (benchmarks/bench.py): BENCH=quick for tiny and small only (a few minutes);
+# the default adds paper and 15,000 spheres (pma) and YADE small (15-25 minutes on 2 cores).
+BENCH ?= default
+bench: | $(VENV_STAMP) $(YADE_STAMP)
+	OMP_NUM_THREADS=1 $(PYTHON) benchmarks/bench.py $(if $(filter quick,$(BENCH)),--quick) \
+	  --csv runs/bench/bench.csv
 
 test: setup
 	$(PYTHON) -m pytest -q
