@@ -166,9 +166,15 @@ SCHEMA: dict[str, dict[str, Field]] = {
                         "+h only, with sigma from the walls (the paper's scheme).",
                         _one_of(PROBE_SCHEMES)),
         "shear_mode": Field(str, "tilt",
-                            "How shear probes meet the walls: 'tilt' rotates the walls with the "
-                            "affine deformation (the box becomes a parallelepiped); 'slide' deforms "
-                            "the particles affinely and only translates the walls.",
+                            "How shear probes meet the walls (normal probes are the same in both). "
+                            "'tilt': the walls rotate with the affine deformation (the box becomes "
+                            "a parallelepiped); measures the tangent shear stiffness of the "
+                            "packing. 'slide': the particles are mapped affinely, the box takes "
+                            "only the normal part of the increment (a pure shear leaves the "
+                            "frictionless walls where they are); the particles relax back to the "
+                            "same equilibrium, so it measures zero shear stiffness up to the "
+                            "relaxation noise (exactly 0 for the Hessian tangent). `python -m gma "
+                            "shear-modes RUN_DIR` derives the slide record of a tilt run.",
                             _one_of(("tilt", "slide"))),
     },
     "yade": {
