@@ -97,9 +97,11 @@ study: $(foreach e,$(ENGINES),$(RUN)/$(e)/complete) | $(VENV_STAMP) $(YADE_STAMP
 # tilt record by re-probing its shear perturbations, then fitted: runs/<scene>-slide/<engine>/.
 SHEAR_MODE ?= slide
 shear-modes: runs/$(SCENE)-$(SHEAR_MODE)/$(ENGINE)/fit.csv
-runs/$(SCENE)-$(SHEAR_MODE)/$(ENGINE)/fit.csv: $(RUN)/$(ENGINE)/complete | $(VENV_STAMP)
+runs/$(SCENE)-$(SHEAR_MODE)/$(ENGINE)/fit.csv: $(RUN)/$(ENGINE)/fit.csv | $(VENV_STAMP)
 	$(PYTHON) -m gma shear-modes $(RUN)/$(ENGINE) --mode $(SHEAR_MODE)
 	$(PYTHON) -m gma fit runs/$(SCENE)-$(SHEAR_MODE)/$(ENGINE)
+	$(PYTHON) -m gma sensitivity $(RUN)/$(ENGINE)
+	$(PYTHON) -m gma sensitivity runs/$(SCENE)-$(SHEAR_MODE)/$(ENGINE)
 
 # Ensembles (gma.ensemble): the study over seeds and packing sizes, each member in
 # runs/<scene>-seed<s>[-n<N>]/ with its own scene.toml, fitted; the seed bands go into the
