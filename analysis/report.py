@@ -516,10 +516,10 @@ def _study_section(doc: Doc, sr: SceneRuns, out_dir: Path):
     if "recommended" in s.columns:
         rec = s[pd.to_numeric(s["recommended"], errors="coerce").fillna(0) == 1]
         if len(rec):
-            doc.p("Recommended setting per engine (per knob the cheapest value meeting err_C <= "
+            doc.p("Recommended setting per engine: the cheapest measured setting meeting err_C <= "
                   f"{_g(rec['target_C'].iloc[0]) if 'target_C' in rec else '?'} and err_params <= "
-                  f"{_g(rec['target_params'].iloc[0]) if 'target_params' in rec else '?'}, "
-                  "combined and measured again):")
+                  f"{_g(rec['target_params'].iloc[0]) if 'target_params' in rec else '?'} "
+                  "(knob `combined`: each knob's own choice, combined and measured):")
             doc.ul([f"{r['engine']}: `{r['setting']}`: err_C {_g(r['err_C'], 3)}, err_params "
                     f"{_g(r['err_params'], 3)}, {_seconds(r['seconds'])} per probe point"
                     for _, r in rec.iterrows()])

@@ -42,19 +42,27 @@ Figures (per setting and probe point, then the worst over the points)
                    |da'20| (relative for the moduli, absolute for the
                    dimensionless fabric parameters) against the reference fit.
 
-Timing: with ``--jobs 2`` (the default on two or more cores) two single
-threaded YADE runs share the machine; the ``threads`` settings (-j1 and -j2)
-always run alone, after the others, so that -j2 has the cores to itself and
--j1 is timed the same way.
+Timing: with ``--jobs 2`` (the default mode's default on two or more cores)
+two single-threaded YADE runs share the machine; the ``threads`` settings
+(-j1 and -j2) always run alone, after the others, so that -j2 has the cores
+to itself and -j1 is timed the same way.  The concurrent runs' seconds are
+then scaled to running alone by the ratio of the baseline's seconds alone
+(threads = 1) to the same setting's concurrent seconds at that probe point
+(normalize_concurrent; columns ``seconds_measured``, ``time_factor``,
+``timing``).  ``--jobs 1`` runs everything alone (about twice the time).
 
-Recommended setting per engine: for each knob, among its values with
-err_C <= target_C and err_params <= target_params, the one with the lowest
-err_C among those within TIE (15 %) of the cheapest; if no value meets the
-targets, the most accurate one.  The knobs' choices combined are run once
-more (knob ``recommended``), so the recommended setting is measured, not
-inferred.  pma's ``probes`` knob is left out of the combination: 'hessian'
-is the reference itself (exact, and the cheapest); the combination is that
-of the relaxed probes, which ``make fit`` uses and which cross-check YADE.
+Recommended setting per engine: first, for each knob, among its values
+with err_C <= target_C and err_params <= target_params, the one with the
+lowest err_C among those within TIE (15 %) of the cheapest (if no value
+meets the targets, the most accurate one); these choices combined are run
+once more (knob ``combined``: knobs interact, e.g. a one-sided scheme with
+a smaller h).  The recommended setting (column ``recommended`` = 1) is then
+a measured one: among all measured settings of the engine that meet both
+targets (the combined one included), the lowest err_C within TIE of the
+cheapest; if none does, the most accurate.  pma's ``probes`` knob is left
+out: 'hessian' is the reference itself (exact, and the cheapest); the
+recommendation is that of the relaxed probes, which ``make fit`` uses and
+which cross-check YADE.
 
 Files (reports/<scene>/): ``study.csv`` (one row per engine, knob and value;
 columns STUDY_COLUMNS then the extras), ``study_points.csv`` (one row per
@@ -353,6 +361,7 @@ class PmaPoint:
             result = stiffness_from_probes(rows, self.E0, self.V, sigma=self.sigma,
                                            scheme=setting["scheme"])
         info["process_seconds"] = info["seconds"]
+        info["timing"] = "in process"
         return result, info
 
 
@@ -376,6 +385,33 @@ def settings_for(baseline: dict, knobs: dict) -> list[tuple[str, object, dict]]:
     return out
 
 
+def normalize_concurrent(points: pd.DataFrame) -> pd.DataFrame:
+    """Seconds of YADE runs timed concurrently, scaled to running alone.
+
+    Per probe point, f = (seconds of the baseline run alone: the threads = 1
+    run) / (seconds of the same setting run concurrently); every concurrent
+    row's seconds are multiplied by f (``seconds_measured`` keeps the raw
+    value, ``time_factor`` the factor).  The DEM step counts do not depend on
+    the timing; only the time per step does, about uniformly.
+    """
+    points = points.copy()
+    points["seconds_measured"] = points["seconds"]
+    points["time_factor"] = 1.0
+    conc = points["timing"].astype(str).str.endswith("concurrent")
+    for step in points.loc[conc, "step"].unique():
+        at = (points["step"] == step) & (points["engine"] == "yade")
+        alone = points[at & (points["knob"] == "threads") & (points["value"].astype(str) == "1")]
+        if alone.empty:
+            continue
+        same = points[at & conc & (points["setting"] == alone["setting"].iloc[0])]
+        if same.empty or not same["seconds"].iloc[0] > 0:
+            continue
+        f = float(alone["seconds"].iloc[0]) / float(same["seconds"].iloc[0])
+        points.loc[at & conc, "time_factor"] = f
+        points.loc[at & conc, "seconds"] = points.loc[at & conc, "seconds_measured"] * f
+    return points
+
+
 def aggregate(points: pd.DataFrame) -> pd.DataFrame:
     """study.csv rows: the worst error and the mean seconds over the probe points."""
     rows = []
@@ -388,6 +424,9 @@ def aggregate(points: pd.DataFrame) -> pd.DataFrame:
              "eps33": ";".join(f"{e:g}" for e in g["eps33"]),
              "iterations": int(g["iterations"].sum()),
              "n_not_converged": int(g["n_not_converged"].sum()),
+             "timing": ";".join(dict.fromkeys(g["timing"].astype(str))),
+             "seconds_measured": float(g["seconds_measured"].mean()),
+             "time_factor": float(g["time_factor"].mean()),
              "flags": ";".join(dict.fromkeys(f for v in g["flags"].fillna("")
                                              for f in str(v).split(";") if f))}
         for _, p in g.iterrows():
@@ -408,16 +447,29 @@ def recommend(table: pd.DataFrame, engine: str, baseline: dict, target_c=TARGET_
     best = dict(baseline)
     # pma's 'probes' knob is stated apart: 'hessian' is the reference itself (exact and
     # cheapest); the combined recommendation is that of the relaxed probes make fit uses
-    g = table[(table["engine"] == engine) & ~table["knob"].isin(("recommended", "probes"))]
+    g = table[(table["engine"] == engine) & ~table["knob"].isin(("combined", "probes"))]
     for knob, gk in g.groupby("knob", sort=False):
-        ok = gk[(gk["err_C"] <= target_c) & (gk["err_params"] <= target_params)]
-        if ok.empty:
-            pick = gk.sort_values(["err_C", "seconds"]).iloc[0]
-        else:
-            tmin = ok["seconds"].min()
-            pick = ok[ok["seconds"] <= (1 + TIE) * tmin].sort_values(["err_C", "seconds"]).iloc[0]
-        best[knob] = pick["value"]
+        best[knob] = gk.loc[_pick(gk, target_c, target_params), "value"]
     return best
+
+
+def _pick(g: pd.DataFrame, target_c, target_params):
+    """Index of the row the rule picks (module docstring)."""
+    ok = g[(g["err_C"] <= target_c) & (g["err_params"] <= target_params)]
+    if ok.empty:
+        return g.sort_values(["err_C", "seconds"]).index[0]
+    tmin = ok["seconds"].min()
+    return ok[ok["seconds"] <= (1 + TIE) * tmin].sort_values(["err_C", "seconds"]).index[0]
+
+
+def mark_recommended(table: pd.DataFrame, target_c=TARGET_C, target_params=TARGET_PARAMS):
+    """Column ``recommended``: 1 on the recommended measured setting of each engine."""
+    table["recommended"] = 0
+    for eng, g in table.groupby("engine", sort=False):
+        g = g[g["knob"] != "probes"] if eng == "pma" else g
+        if len(g):
+            table.loc[_pick(g, target_c, target_params), "recommended"] = 1
+    return table
 
 
 def run_study(scene_path, runs="runs", reports="reports", mode="default", engines=("yade", "pma"),
@@ -428,17 +480,16 @@ def run_study(scene_path, runs="runs", reports="reports", mode="default", engine
         def log(line):
             print(line, flush=True)
     cfg = MODES[mode]
-    scene = scene_mod.load(scene_path)
-    run_root = Path(runs) / scene.name
+    scene = scene_mod.load(Path(scene_path).resolve())   # YADE runs in the repository
+    run_root = Path(runs).resolve() / scene.name
     out_dir = Path(reports) / scene.name
     work = run_root / "study"
     work.mkdir(parents=True, exist_ok=True)
     out_dir.mkdir(parents=True, exist_ok=True)
-    jobs = jobs or min(2, os.cpu_count() or 1)
+    jobs = jobs or (min(2, os.cpu_count() or 1) if "threads" in cfg["yade"] else 1)
     t_start = time.time()
     point_rows: list[dict] = []
     ref_rows: list[dict] = []
-    recommended_text = {}
 
     def add_row(engine, knob, value, setting, default, step, eps33, measured, info, ref):
         ev = evaluate(measured, ref)
@@ -481,23 +532,19 @@ def run_study(scene_path, runs="runs", reports="reports", mode="default", engine
             pts = {s: PmaPoint(scene, rec, s, e) for s, e in points}
             _run_pma_plan(pts, refs, plan, base, add_row, log, t_start)
         if cfg["recommended"]:
-            table = aggregate(pd.DataFrame(point_rows))
+            table = aggregate(normalize_concurrent(pd.DataFrame(point_rows)))
             best = recommend(table, engine, base, target_c, target_params)
-            plan = [("recommended", setting_key(best), best)]
-            log(f"study: {engine} recommended setting {setting_key(best)}: measuring it")
+            plan = [("combined", setting_key(best), best)]
+            log(f"study: {engine}: the knobs' choices combined, {setting_key(best)}: measuring it")
             if engine == "yade":
                 _run_yade_plan(scene, rec, points, refs, plan, base, work, jobs, fresh, add_row,
                                log, t_start, solo=best["threads"] != 1)
             else:
                 _run_pma_plan(pts, refs, plan, base, add_row, log, t_start)
-            recommended_text[engine] = setting_key(best)
 
-    points_df = pd.DataFrame(point_rows)
+    points_df = normalize_concurrent(pd.DataFrame(point_rows))
     table = aggregate(points_df)
-    table["recommended"] = 0
-    for engine, key in recommended_text.items():
-        table.loc[(table["engine"] == engine) & (table["knob"] == "recommended"),
-                  "recommended"] = 1
+    mark_recommended(table, target_c, target_params)
     table["mode"] = mode
     table["target_C"] = target_c
     table["target_params"] = target_params
@@ -556,10 +603,13 @@ def _run_yade_plan(scene, rec, points, refs, plan, base, work, jobs, fresh, add_
         d, cached = run_yade(scene_path, st, work / name, e["setting"], fresh)
         return e, d, cached
 
+    concurrent = jobs > 1 and len([e for e in entries if not e["alone"]]) > 1
+
     def finish(e, d, cached):
         pr, info = yade_measure(d, e["setting"])
+        info["timing"] = "alone" if e["alone"] or not concurrent else f"{jobs} concurrent"
         for knob, value in e["uses"]:
-            ev = add_row("yade", knob, value, e["setting"], e["setting"] == base and knob != "recommended",
+            ev = add_row("yade", knob, value, e["setting"], e["setting"] == base and knob != "combined",
                     e["step"], e["eps"], pr, info, refs[e["step"]])
         done[0] += 1
         if not cached:
@@ -592,7 +642,12 @@ def _run_pma_plan(pts, refs, plan, base, add_row, log, t_start):
     for knob, value, setting in plan:
         for step, pt in pts.items():
             measured, info = pt.run(setting)
-            ev = add_row("pma", knob, value, setting, setting == base and knob != "recommended",
+            if info["seconds"] < 1.0:
+                # sub-second timings are noisy: the fastest of three (same result)
+                info["seconds"] = min([info["seconds"]] + [pt.run(setting)[1]["seconds"]
+                                                          for _ in range(2)])
+                info["process_seconds"] = info["seconds"]
+            ev = add_row("pma", knob, value, setting, setting == base and knob != "combined",
                          step, pt.eps33, measured, info, refs[step])
             k += 1
             log(f"study: pma {k}/{total} {knob} = {_fmt_value(value)} step {step}: "

@@ -14,11 +14,13 @@ from gma import study
 
 from conftest import REPO, SCENES, require_yade
 
-# The shortened tiny scene: loaded from eps33 = 0.05 on; one probe point at 0.12.
+# The shortened tiny scene: five increments of 0.05, one probe point at 0.25 (at 0.12,
+# reached by increments of 0.02, YADE's state was marginal: C44 of the exact tangent
+# 5e-4 of C11, and a probe rearranged it).
 SCENE_CHANGES = (("name = \"tiny\"", "name = \"tiny_study\""),
-                 ("final_eps33 = 0.30", "final_eps33 = 0.12"),
-                 ("increment = 0.01", "increment = 0.02"),
-                 ("probe_eps33 = [0.20, 0.25, 0.30]", "probe_eps33 = [0.12]"),
+                 ("final_eps33 = 0.30", "final_eps33 = 0.25"),
+                 ("increment = 0.01", "increment = 0.05"),
+                 ("probe_eps33 = [0.20, 0.25, 0.30]", "probe_eps33 = [0.25]"),
                  ("max_steps = 100000", "max_steps = 20000"))
 # YADE (tolerance 1e-5, h = 1e-4) against the exact tangent of its own configuration:
 # about 2e-4 measured on tiny; a wrong sign, factor or component order gives order 1.
@@ -110,8 +112,8 @@ def test_quick_study_on_tiny_both_engines_and_the_report(tmp_path, tiny_packing)
     t = pd.read_csv(tmp_path / "reports" / "tiny_study" / "study.csv")
     assert list(t.columns[:6]) == list(study.STUDY_COLUMNS)
     assert set(t["engine"]) == {"yade", "pma"}
-    for eng, knobs in (("yade", {"tolerance", "scheme", "magnitude", "recommended"}),
-                       ("pma", {"tolerance", "magnitude", "probes", "recommended"})):
+    for eng, knobs in (("yade", {"tolerance", "scheme", "magnitude", "combined"}),
+                       ("pma", {"tolerance", "magnitude", "probes", "combined"})):
         assert knobs <= set(t.loc[t["engine"] == eng, "knob"]), eng
     assert (t["seconds"] > 0).all()
     assert np.isfinite(t["err_C"]).all() and (t["err_C"] >= 0).all()
