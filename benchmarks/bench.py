@@ -104,7 +104,9 @@ def bench_pma(size: str, workers: list[int], log) -> list[dict]:
     out["probe_point_s_serial"] = time.perf_counter() - t
     for w in workers:
         with parallel.make_executor("local", workers=w) as ex:
-            ex.map(parallel.selftest_task, [{"key": f"warm{i}", "x": i} for i in range(w)])
+            # warm-up on another probe point number: the workers start and import the engine;
+            # the timed point below rebuilds its System in every worker as a real one does
+            driver.relax_probes(s, A, c, x, 0, sc, executor=ex)
             t = time.perf_counter()
             rows = driver.relax_probes(s, A, c, x, 1, sc, executor=ex)
             out[f"probe_point_s_{w}w"] = time.perf_counter() - t

@@ -1,0 +1,132 @@
+"""Ensembles: the same study over seeds and packing sizes (``make ensemble``).
+
+    python -m gma.ensemble SCENE --seeds "1 2 3" [--sizes "150 300"] [--engine pma|yade]
+        [--executor local] [--workers N] [--scheduler ADDR] [--runs runs] [--reports reports]
+
+Each member is the scene with ``particles.seed = s`` and ``particles.count = N``
+(``Scene.with_changes``; the box follows from the count and the density), in
+``<runs>/<scene>-seed<s>/`` when N is the scene's own count (the convention
+analysis.data reads as seed bands) or ``<runs>/<scene>-seed<s>-n<N>/``
+otherwise, each with its own ``scene.toml``, ``packing.npz``, the engine's run
+record and ``fit.csv`` (python -m gma fit).  Members that are complete are
+not rerun (a record resumes like ``make compact``).  The probe relaxations use
+the executor given (gma.parallel; made before any work, so an unreachable
+scheduler stops it at once).  Then analysis.sizes writes the size effect on
+C_ij and on the fitted parameters to ``<reports>/<scene>/size_effect.{csv,md,png}``
+and the report of the scene is rebuilt (its figures draw the seed bands).
+"""
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def member_name(scene: str, seed: int, count: int, base_count: int) -> str:
+    return f"{scene}-seed{seed}" + ("" if count == base_count else f"-n{count}")
+
+
+def members(base, seeds, sizes):
+    """[(name, scene)] of the ensemble, sizes outer, seeds inner."""
+    out = []
+    for n in (sizes or [base.particles.count]):
+        for s in seeds:
+            name = member_name(base.name, s, n, base.particles.count)
+            out.append((name, base.with_changes(scene={"name": name},
+                                                particles={"seed": int(s), "count": int(n)})))
+    return out
+
+
+def run(scene: str, seeds, sizes=(), engine="pma", executor=None, runs="runs",
+        reports="reports", log=print, report=True, yade_args=()) -> list[Path]:
+    from gma import scene as scene_mod
+    from gma.packing import packing_for_scene
+    from gma.shearmodes import scene_toml
+
+    base = scene_mod.load(scene_mod.resolve(scene, REPO / "scenes"))
+    runs = Path(runs)
+    dirs = []
+    for name, sc in members(base, list(seeds), list(sizes)):
+        d = runs / name
+        d.mkdir(parents=True, exist_ok=True)
+        sp = d / "scene.toml"
+        text = scene_toml(sc)
+        if not sp.exists() or sp.read_text() != text:
+            sp.write_text(text)
+        sc = scene_mod.load(sp)
+        pk = d / "packing.npz"
+        if not pk.exists():
+            p = packing_for_scene(sc)
+            p.save(pk)
+            log(f"ensemble: {name}: packing of {sc.particles.count} spheres (seed "
+                f"{sc.particles.seed}) in {p.seconds:.1f} s")
+        out = d / engine
+        if not (out / "complete").exists():
+            log(f"ensemble: {name}: compacting with {engine}")
+            if engine == "pma":
+                from gma.pma import driver
+                driver.compact(sc, pk, out, log=lambda line: None, executor=executor)
+            else:
+                cmd = ["yade", "-n", "-x", str(REPO / "yade_scripts" / "compact.py"), "--scene",
+                       str(sp), "--packing", str(pk), "--out", str(out), *yade_args]
+                r = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
+                if r.returncode != 0:
+                    raise RuntimeError(f"{name}: yade compact failed ({r.returncode}): "
+                                       f"{r.stdout[-1500:]}{r.stderr[-1500:]}")
+        fit = out / "fit.csv"
+        if not fit.exists() or fit.stat().st_mtime < (out / "complete").stat().st_mtime:
+            r = subprocess.run([sys.executable, "-m", "gma", "fit", str(out)], cwd=REPO,
+                               capture_output=True, text=True)
+            if r.returncode != 0:
+                raise RuntimeError(f"{name}: gma fit failed: {r.stderr[-1500:]}")
+            log(f"ensemble: {name}: fitted -> {fit}")
+        dirs.append(d)
+    from analysis import sizes as sizes_mod
+    res = sizes_mod.write_size_effect(base.name, runs=runs, reports=reports, engine=engine)
+    log(f"ensemble: size effect -> {res['md']}")
+    if report:
+        from analysis.report import build_report
+        rr = build_report(base.name, runs=[str(runs)], out=str(reports))
+        log(f"ensemble: report -> {rr['md']}")
+    return dirs
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m gma.ensemble", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("scene")
+    ap.add_argument("--seeds", default="1 2 3", help='e.g. "1 2 3"')
+    ap.add_argument("--sizes", default="", help='sphere counts, e.g. "150 300" (default: the scene\'s)')
+    ap.add_argument("--engine", default="pma", choices=("pma", "yade"))
+    ap.add_argument("--executor", default="local")
+    ap.add_argument("--workers", type=int, default=None)
+    ap.add_argument("--scheduler", default=None)
+    ap.add_argument("--runs", default="runs")
+    ap.add_argument("--reports", default="reports")
+    ap.add_argument("--no-report", action="store_true")
+    a = ap.parse_args(argv)
+    from gma import parallel
+    seeds = [int(s) for s in a.seeds.replace(",", " ").split()]
+    sizes = [int(s) for s in a.sizes.replace(",", " ").split()]
+    try:
+        ex = parallel.make_executor(a.executor, a.workers, a.scheduler) if a.engine == "pma" else None
+    except parallel.ExecutorError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    yade_args = ["--probe-executor", a.executor] + (["--probe-workers", str(a.workers)]
+                                                     if a.workers else []) \
+        + (["--scheduler", a.scheduler] if a.scheduler else [])
+    try:
+        run(a.scene, seeds, sizes, a.engine, ex, a.runs, a.reports, report=not a.no_report,
+            yade_args=yade_args)
+    finally:
+        if ex is not None:
+            ex.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
