@@ -1,7 +1,7 @@
 """Speed of the in-house engine (gma.pma): figures printed, never asserted.
 
     .venv/bin/python benchmarks/bench_pma.py [--scenes tiny,small,paper] [--eps 0.10]
-        [--increment 0.005] [--csv out.csv] [--full]
+        [--increment 0.005] [--then 3] [--csv out.csv] [--full]
 
 For each scene: the packing (runs/<scene>/packing.npz if present, else built
 with gma.packing.packing_for_scene), compaction to eps33 = --eps with the
@@ -46,30 +46,37 @@ def packing(sc):
     return pk, time.perf_counter() - t
 
 
-def bench(name: str, eps_target: float, increment: float | None, full: bool) -> dict:
+def bench(name: str, eps_target: float, increment: float | None, full: bool,
+          then: int = 0) -> dict:
     sc = scene_mod.load(REPO / "scenes" / f"{name}.toml")
     pk, t_pack = packing(sc)
     law = kernel.Law.from_scene(sc)
     inc = increment or sc.loading.increment
     path = [round(i * inc, 12) for i in range(int(round(eps_target / inc)) + 1)]
+    # --then: more increments of the scene's own size after the target (per-increment
+    # figures of the real path, past a coarse approach)
+    path += [round(path[-1] + (k + 1) * sc.loading.increment, 12) for k in range(then)]
+    n_coarse = len(path) - 1 - then
     x = pk.positions.copy()
     A_prev, c_prev, pts, nrm = driver._die(sc.box0, 0.0)
     s = System(pk.radii, law, pts, nrm, c_prev)
     its, secs, fo = [], [], []
-    for e in path[1:]:
+    for step, e in enumerate(path[1:], start=1):
         A, c, pts, nrm = driver._die(sc.box0, e)
         x = driver._premap(A_prev, c_prev, x, A, c)
         s.set_walls(pts, nrm, c)
         t = time.perf_counter()
         r = s.relax(x, sc.pma.tolerance, sc.pma.max_iterations,
                     first_order_until=driver.FIRST_ORDER_UNTIL)
-        secs.append(time.perf_counter() - t)
-        its.append(r.newton_iterations)
-        fo.append(r.fallback_iterations)
+        dt = time.perf_counter() - t
+        if step > n_coarse or then == 0:
+            secs.append(dt)
+            its.append(r.newton_iterations)
+            fo.append(r.fallback_iterations)
         x = r.x.reshape(-1, 3)
         A_prev, c_prev = A, c
         print(f"  {name}: eps33 {e:.3f}: {r.newton_iterations} Newton it, {r.fallback_iterations} "
-              f"L-BFGS evaluations, {secs[-1]:.2f} s, residual {r.residual:.1e}", flush=True)
+              f"L-BFGS evaluations, {dt:.2f} s, residual {r.residual:.1e}", flush=True)
     A, c = A_prev, c_prev
     V = geometry.volume(A)
     xf = x.ravel()
@@ -133,12 +140,15 @@ def main(argv=None) -> int:
     ap.add_argument("--eps", type=float, default=0.10, help="eps33 of the measured state")
     ap.add_argument("--increment", type=float, default=None, help="default: the scene's")
     ap.add_argument("--csv", default=None)
+    ap.add_argument("--then", type=int, default=0,
+                    help="after --eps, this many increments of the scene's size; the "
+                         "per-increment figures are theirs")
     ap.add_argument("--full", action="store_true", help="also time the whole study")
     args = ap.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     rows = []
     for name in args.scenes.split(","):
-        r = bench(name, args.eps, args.increment, args.full)
+        r = bench(name, args.eps, args.increment, args.full, args.then)
         rows.append(r)
         print(f"{name}: " + ", ".join(f"{k} = {v:.4g}" if isinstance(v, float) else f"{k} = {v}"
                                       for k, v in r.items()), flush=True)
