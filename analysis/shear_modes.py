@@ -236,6 +236,11 @@ def section(doc, scene: str, runs, out_dir: Path) -> dict:
         return {}
     if missing:
         doc.p(f"Missing (no record or fit table): {', '.join(missing)}.")
+    if not any(_fit(found, e, "tilt") is not None and _fit(found, e, "slide") is not None
+               for e in ENGINES):
+        doc.p("No engine has fit tables in both modes: no comparison (run `make shear-modes "
+              f"SCENE={scene} ENGINE=<engine>`).")
+        return {}
     figures = {"shear_modes": fig_modes(found, out_dir / FIG_MODES)}
     doc.fig(figures["shear_modes"], "Top: the measured shear components and the fit errors "
             "(C44 and the largest normal one) in both modes. Bottom: the five fitted parameters "

@@ -205,3 +205,30 @@ def test_yade_slide_record_from_a_tiny_checkpoint(tmp_path, tiny_scene, tiny_pac
     rec = read_record(tilt).probes.set_index(["probe", "sign"])
     for r in rows:
         assert r["energy"] == pytest.approx(float(rec.loc[("33", r["sign"]), "energy"]), rel=1e-12)
+
+
+def test_report_section_compares_both_modes(tiny_records, tmp_path):
+    """analysis.shear_modes on the tiny records: figures, the claims per mode (slide: shear
+    near zero holds; tilt: it does not), the contacts next to both fits, the sensitivity."""
+    from analysis.report import Doc
+    from analysis import shear_modes as sm
+    from gma.fitrun import fit_run_dir
+
+    tilt, slide = tiny_records
+    for d in (tilt, slide):
+        if not (d / "fit.csv").exists():
+            fit_run_dir(d)
+    sensitivity.study_run_dir(tilt)
+    doc = Doc()
+    figs = sm.section(doc, "tiny", [tilt.parent.parent], tmp_path)
+    assert set(figs) == {"shear_modes", "shear_sensitivity"}
+    assert all(p.exists() for p in figs.values())
+    found = sm.load("tiny", [tilt.parent.parent])
+    rows = {name: out for name, _, out in sm.claim_rows(found)}
+    shear = rows["shear stiffness very close to zero"]
+    assert shear[("pma", "slide")].verdict == "holds"
+    assert shear[("pma", "tilt")].verdict == "does not hold"
+    agr = {(e, m): d for e, m, d, _ in sm.micro_agreement(found)}
+    assert set(agr[("pma", "tilt")]) == {"a20", "a40", "a20p"}
+    text = str(doc.blocks)
+    assert "Which mode reproduces which claim" in text and "closer:" in text
