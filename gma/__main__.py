@@ -83,6 +83,8 @@ def main(argv=None) -> int:
     p.add_argument("--mode", default="slide", choices=("tilt", "slide"))
     p.add_argument("--out", default=None, help="default: runs/<scene>-<mode>/<engine>")
     p.add_argument("--yade", default="yade", help="YADE executable (YADE records)")
+    p.add_argument("--partial", action="store_true",
+                   help="derive from a run still in progress (its committed steps)")
     p.set_defaults(func=_shear_modes)
     p = sub.add_parser("sensitivity", help="refit a fit table with its shear components scaled "
                                            "down (1, 0.3, 0.1, 0.03, 0.01)")

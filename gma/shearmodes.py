@@ -183,11 +183,17 @@ def yade_shear_probes(run_dir, step: int, scene_path, names, mode: str, json_pat
 # --------------------------------------------------------------------------
 # the derived record
 
-def derive(run_dir, out_dir=None, mode: str = "slide", yade: str = "yade", log=print) -> Path:
-    """Write the record of ``run_dir`` in shear mode ``mode`` (module docstring); returns it."""
+def derive(run_dir, out_dir=None, mode: str = "slide", yade: str = "yade", log=print,
+           partial: bool = False) -> Path:
+    """Write the record of ``run_dir`` in shear mode ``mode`` (module docstring); returns it.
+
+    ``partial``: derive from a record still running (its committed steps); the derived
+    record is then not marked complete and says so in meta.json (derived_from.partial)."""
     run_dir = Path(run_dir)
-    if not (run_dir / "complete").exists():
-        raise record.RecordError(f"{run_dir}: not complete (finish `make compact` first)")
+    src_complete = (run_dir / "complete").exists()
+    if not src_complete and not partial:
+        raise record.RecordError(f"{run_dir}: not complete (finish `make compact` first, or "
+                                 f"pass --partial)")
     src = record.read_record(run_dir)
     meta = src.meta
     engine = meta.get("engine")
@@ -200,7 +206,7 @@ def derive(run_dir, out_dir=None, mode: str = "slide", yade: str = "yade", log=p
     out = Path(out_dir) if out_dir else derived_dir(run_dir, mode)
     # the work area: YADE's JSON per probe point (kept, so a rerun resumes)
     work = out.parent / f".{out.name}.derive"
-    src_time = (run_dir / "complete").stat().st_mtime
+    src_time = (run_dir / ("complete" if src_complete else "steps.csv")).stat().st_mtime
     if (out / "complete").exists():
         if (out / "complete").stat().st_mtime >= src_time:
             log(f"{out}: complete already, newer than {run_dir} (delete it to derive again)")
@@ -259,16 +265,20 @@ def derive(run_dir, out_dir=None, mode: str = "slide", yade: str = "yade", log=p
                       "recomputed_probes": list(names), "recomputed_rows": n_new,
                       "copied": "steps.csv, contacts/, the normal probe rows",
                       "command": f"python -m gma shear-modes {run_dir} --mode {mode}",
-                      "seconds": seconds, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")},
+                      "seconds": seconds, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                      "partial": not src_complete,
+                      "last_step": int(step_rows[-1]["step"]) if step_rows else -1},
         timings={**meta.get("timings", {}), "derive_s": seconds})
-    record._atomic_write_bytes(out / "complete", b"")
-    log(f"shear-modes: {out} complete ({n_new} probe rows recomputed, {seconds:.0f} s)")
+    if src_complete:
+        record._atomic_write_bytes(out / "complete", b"")
+    log(f"shear-modes: {out} {'complete' if src_complete else 'written (partial: the source run is not complete)'}"
+        f" ({n_new} probe rows recomputed, {seconds:.0f} s)")
     return out
 
 
 def main_cli(args) -> int:
     """``python -m gma shear-modes RUN_DIR [--mode slide] [--out DIR] [--yade yade]``."""
     derive(args.run_dir, args.out, args.mode, yade=args.yade,
-           log=lambda m: print(m, flush=True))
+           log=lambda m: print(m, flush=True), partial=args.partial)
     return 0
 
