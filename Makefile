@@ -4,7 +4,10 @@ ENGINE  ?= yade
 THREADS ?=
 # Probe relaxations (gma.parallel): serial | local (a pool of WORKERS, default all cores) | dask
 # (SCHEDULER=tcp://host:port, or a LocalCluster of WORKERS processes when empty).
-EXECUTOR  ?= local
+# Default serial: at tiny and small a task's set-up (a yade start, ~3 s; a pma factorisation)
+# costs more than its probe (measured 2-worker/1-worker speed-up 0.53x for pma on small);
+# use local or dask where one probe takes tens of seconds (YADE at paper scale).
+EXECUTOR  ?= serial
 WORKERS   ?=
 SCHEDULER ?=
 PYTHON  := .venv/bin/python

@@ -360,7 +360,7 @@ def make_executor(kind: str = "local", workers=None, scheduler=None, threads: bo
 
 def from_env(workers=None, scheduler=None, kind=None, **kw) -> Executor:
     """make_executor from EXECUTOR, WORKERS, SCHEDULER (arguments win when given)."""
-    kind = kind or os.environ.get("EXECUTOR") or "local"
+    kind = kind or os.environ.get("EXECUTOR") or "serial"
     workers = workers or os.environ.get("WORKERS") or None
     scheduler = scheduler or os.environ.get("SCHEDULER") or None
     return make_executor(kind, workers, scheduler, **kw)

@@ -23,8 +23,8 @@ def main(argv=None) -> int:
     p.add_argument("--stop-after", type=int, default=None, help="stop after this step (tests)")
     p.add_argument("-v", "--verbose", action="store_true", help="a line per probe relaxation")
     p.add_argument("--executor", default=None,
-                   help="probe relaxations: serial, local (a process pool, the default) or dask "
-                        "(default: $EXECUTOR or local; gma.parallel)")
+                   help="probe relaxations: serial (the default), local (a process pool) or dask "
+                        "(default: $EXECUTOR or serial; gma.parallel)")
     p.add_argument("--workers", type=int, default=None,
                    help="pool size (default: $WORKERS or all cores)")
     p.add_argument("--scheduler", default=None,
