@@ -47,7 +47,7 @@ def packing(sc):
 
 
 def bench(name: str, eps_target: float, increment: float | None, full: bool,
-          then: int = 0) -> dict:
+          then: int = 0, save_state: str | None = None) -> dict:
     sc = scene_mod.load(REPO / "scenes" / f"{name}.toml")
     pk, t_pack = packing(sc)
     law = kernel.Law.from_scene(sc)
@@ -98,8 +98,11 @@ def bench(name: str, eps_target: float, increment: float | None, full: bool,
     t = time.perf_counter()
     tan = s.tangent(x, V, sc.probes.shear_mode)
     t_tan = time.perf_counter() - t
-    # probes at +h, Newton from the affine map, the equilibrium factor reused
+    if save_state:
+        np.save(save_state, x)
+    # probes at +h, Newton from the affine map, the equilibrium factor (the tangent's) reused
     r0 = s.relax(x, sc.pma.tolerance, sc.pma.max_iterations)
+    r0.factor = tan.factor
     probe_t, probe_it = [], []
     for pname, unit in PROBE_SETS[sc.probes.set]:
         de = [sc.probes.magnitude * u for u in unit]
@@ -143,12 +146,15 @@ def main(argv=None) -> int:
     ap.add_argument("--then", type=int, default=0,
                     help="after --eps, this many increments of the scene's size; the "
                          "per-increment figures are theirs")
+    ap.add_argument("--save-state", default=None,
+                    help="save the measured state's positions (.npy; SCENE is replaced)")
     ap.add_argument("--full", action="store_true", help="also time the whole study")
     args = ap.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     rows = []
     for name in args.scenes.split(","):
-        r = bench(name, args.eps, args.increment, args.full, args.then)
+        r = bench(name, args.eps, args.increment, args.full, args.then,
+                  args.save_state.replace("SCENE", name) if args.save_state else None)
         rows.append(r)
         print(f"{name}: " + ", ".join(f"{k} = {v:.4g}" if isinstance(v, float) else f"{k} = {v}"
                                       for k, v in r.items()), flush=True)

@@ -503,7 +503,10 @@ def compact(scene, packing_path, out_dir, resume: bool = True, verbose: bool = F
                 # an unjammed state (no load-bearing network): its contacts of
                 # vanishing overlap converge like the compaction increments
                 unjammed = bool(system.rattlers(x).all())
-                rows = relax_probes(system, A, c, x, k, scene, factor=r.factor,
+                # the equilibrium Hessian's factor for modified Newton: the tangent's
+                # (exact) when it was computed, else the relaxation's last one
+                fac0 = tan.factor if tan is not None and tan.factor is not None else r.factor
+                rows = relax_probes(system, A, c, x, k, scene, factor=fac0,
                                     progress=log if verbose else None,
                                     first_order_until=FIRST_ORDER_UNTIL if unjammed else None,
                                     executor=executor)
