@@ -340,15 +340,18 @@ class PmaPoint:
         if kind in ("relax", "both"):
             from gma.pma.minimize import Factor, _block_shifts
             t0 = time.perf_counter()
-            # the factorisation the driver has from the probe point's own relaxation
-            # (relax_probes reuses it); counted in the seconds here
-            xf = self.x.ravel()
-            newton, weak = self.system.split(xf)
-            solve = newton | weak
-            H = self.system.hess(xf, solve)
-            fac = Factor(H, solve, 0.0,
-                         _block_shifts(H, weak[solve], 3, 1e-3) if weak.any() else None)
-            fac = fac if fac.positive_definite else None
+            # the equilibrium factorisation relax_probes reuses, as in the driver: the
+            # tangent's when one was computed ('both'), else the point's own (counted here)
+            if tan is not None and tan.factor is not None:
+                fac = tan.factor
+            else:
+                xf = self.x.ravel()
+                newton, weak = self.system.split(xf)
+                solve = newton | weak
+                H = self.system.hess(xf, solve)
+                fac = Factor(H, solve, 0.0,
+                             _block_shifts(H, weak[solve], 3, 1e-3) if weak.any() else None)
+                fac = fac if fac.positive_definite else None
             info["seconds"] += time.perf_counter() - t0
             sc = self.scene.with_changes(
                 probes={"magnitude": float(setting["magnitude"]), "scheme": setting["scheme"]},
