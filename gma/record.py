@@ -67,7 +67,8 @@ class RecordError(RuntimeError):
     """A record file is malformed; the message names the file and the row."""
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename."""
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     with open(tmp, "wb") as fh:
         fh.write(data)
@@ -218,11 +219,11 @@ class RecordWriter:
         return cols
 
     def _rewrite_steps(self):
-        _atomic_write_bytes(self.run_dir / "steps.csv",
+        atomic_write_bytes(self.run_dir / "steps.csv",
                             _csv_text(self._steps_header, self._steps).encode())
 
     def _rewrite_probes(self):
-        _atomic_write_bytes(self.run_dir / "probes.csv",
+        atomic_write_bytes(self.run_dir / "probes.csv",
                             _csv_text(self._probes_header, self._probes).encode())
 
     def append_step(self, row: dict) -> None:
@@ -259,7 +260,7 @@ class RecordWriter:
         path = self.contacts_dir / f"step_{step:04d}.npz"
         buf = io.BytesIO()
         np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})
-        _atomic_write_bytes(path, buf.getvalue())
+        atomic_write_bytes(path, buf.getvalue())
         return path
 
     def write_meta(self, **fields) -> None:
@@ -268,7 +269,7 @@ class RecordWriter:
         self.meta.update(fields)
         if timings:
             self.meta.setdefault("timings", {}).update(timings)
-        _atomic_write_bytes(self.run_dir / "meta.json",
+        atomic_write_bytes(self.run_dir / "meta.json",
                             (json.dumps(self.meta, indent=2, sort_keys=True) + "\n").encode())
 
 

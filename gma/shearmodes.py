@@ -270,7 +270,7 @@ def derive(run_dir, out_dir=None, mode: str = "slide", yade: str = "yade", log=p
                       "last_step": int(step_rows[-1]["step"]) if step_rows else -1},
         timings={**meta.get("timings", {}), "derive_s": seconds})
     if src_complete:
-        record._atomic_write_bytes(out / "complete", b"")
+        record.atomic_write_bytes(out / "complete", b"")
     log(f"shear-modes: {out} {'complete' if src_complete else 'written (partial: the source run is not complete)'}"
         f" ({n_new} probe rows recomputed, {seconds:.0f} s)")
     return out

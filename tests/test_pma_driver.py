@@ -90,7 +90,7 @@ def test_record_is_complete_and_consistent(tiny_run, tiny_scene):
         assert st["n_contacts"] == row["n_contacts"] and st["n_rattlers"] == row["n_rattlers"]
     meta = json.loads((out / "meta.json").read_text())
     assert meta["engine"] == "pma"
-    assert meta["effects"] == ["hertz_normal_contacts", "rigid_frictionless_walls"]
+    assert meta["effects"] == ["hertz_normal_contact", "rigid_frictionless_walls"]
     assert meta["engines_used"] == list(driver.ENGINES_USED)
     assert meta["timings"]["total_s"] > 0
     tan = driver.read_tangent(out / "tangent.csv")

@@ -65,7 +65,7 @@ from gma.pma.system import VOIGT_WEIGHTS, System
 
 ENGINE = "pma"
 ENGINE_VERSION = "gma.pma 1"
-EFFECTS = ("hertz_normal_contacts", "rigid_frictionless_walls")
+EFFECTS = ("hertz_normal_contact", "rigid_frictionless_walls")
 ENGINES_USED = kernel.ENGINE_NAMES + minimize.ENGINE_NAMES + ("hessian_tangent",)
 # Largest overlap (fraction of R) before the run is declared diverged (module docstring).
 MAX_OVERLAP = 0.75
@@ -101,7 +101,7 @@ class DivergenceError(RuntimeError):
 # small files
 
 # the record's own atomic write (temporary file in the same folder, fsync, rename)
-_atomic_write = record._atomic_write_bytes
+_atomic_write = record.atomic_write_bytes
 
 
 class TangentTable:
