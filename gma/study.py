@@ -419,6 +419,7 @@ def aggregate(points: pd.DataFrame) -> pd.DataFrame:
     """study.csv rows: the worst error and the mean seconds over the probe points."""
     rows = []
     for (eng, knob, value), g in points.groupby(["engine", "knob", "value_text"], sort=False):
+        g = g.sort_values("step")
         r = {"engine": eng, "knob": knob, "value": g["value"].iloc[0],
              "seconds": float(g["seconds"].mean()), "err_C": float(g["err_C"].max()),
              "err_params": float(g["err_params"].max()),
@@ -537,7 +538,8 @@ def run_study(scene_path, runs="runs", reports="reports", mode="default", engine
         if cfg["recommended"]:
             table = aggregate(normalize_concurrent(pd.DataFrame(point_rows)))
             best = recommend(table, engine, base, target_c, target_params)
-            plan = [("combined", setting_key(best), best)]
+            changed = {k: v for k, v in best.items() if v != base[k]}
+            plan = [("combined", setting_key(changed) if changed else "baseline", best)]
             log(f"study: {engine}: the knobs' choices combined, {setting_key(best)}: measuring it")
             if engine == "yade":
                 _run_yade_plan(scene, rec, points, refs, plan, base, work, jobs, fresh, add_row,
