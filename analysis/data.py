@@ -53,7 +53,7 @@ def mask_flagged(fit: pd.DataFrame) -> pd.DataFrame:
         return fit
     fit = fit.copy()
     flags = [set(filter(None, (x.strip() for x in str(v).split(";"))))
-             for v in fit["flags"].fillna("")]
+             for v in fit["flags"].astype(object).where(fit["flags"].notna(), "")]
     fitted = [c for c in fit.columns if c in PARAMS or c.startswith(("fit_", "err_", "sd_"))]
     micro = [c for c in fit.columns if c.startswith("micro_")]
     for i, fs in zip(fit.index, flags):
