@@ -1,5 +1,7 @@
 # The harness's entry points.  `make help` lists them.
-SCENE   ?= small
+# demo (800 spheres, 5 probe points) is the default: `make report` on it takes about 7 min on a
+# fresh 2-core machine; small (1,000 spheres, 9 points) takes 20-30 min, almost all of it YADE.
+SCENE   ?= demo
 ENGINE  ?= yade
 THREADS ?=
 # Probe relaxations (gma.parallel): serial | local (a pool of WORKERS, default all cores) | dask
@@ -23,16 +25,16 @@ YADE_STAMP := .venv/.yade-checked
 .DELETE_ON_ERROR:
 
 help:
-	@echo "make report  [SCENE=small]           compact (both engines) -> fit -> report"
-	@echo "make compact [SCENE=small] [ENGINE=yade|pma] [THREADS=n] [EXECUTOR=serial|local|dask] [WORKERS=n] [SCHEDULER=tcp://host:port]"
+	@echo "make report  [SCENE=demo]           compact (both engines) -> fit -> report"
+	@echo "make compact [SCENE=demo] [ENGINE=yade|pma] [THREADS=n] [EXECUTOR=serial|local|dask] [WORKERS=n] [SCHEDULER=tcp://host:port]"
 	@echo "make ensemble SCENE=tiny SEEDS=\"1 2 3\" [SIZES=\"150 300\"] [ENGINE=pma|yade]  seeds and sizes, fitted and aggregated"
-	@echo "make fit     [SCENE=small] [ENGINE=yade|pma]"
-	@echo "make report-only [SCENE=small]       the report from whatever records exist now"
-	@echo "make shear-modes [SCENE=small] [ENGINE=yade|pma]  the run with slide-mode shear probes"
-	@echo "make study   [SCENE=small]           what accuracy costs in time"
+	@echo "make fit     [SCENE=demo] [ENGINE=yade|pma]"
+	@echo "make report-only [SCENE=demo]       the report from whatever records exist now"
+	@echo "make shear-modes [SCENE=demo] [ENGINE=yade|pma]  the run with slide-mode shear probes"
+	@echo "make study   [SCENE=demo]           what accuracy costs in time"
 	@echo "make bench [BENCH=quick]             speed figures (printed and runs/bench/bench.csv)"
 	@echo "make test                            the whole test suite (what CI runs)"
-	@echo "make packing [SCENE=small]           the initial packing runs/<scene>/packing.npz"
+	@echo "make packing [SCENE=demo]           the initial packing runs/<scene>/packing.npz"
 	@echo "make setup                           venv from pyproject.toml, Debian's yade if missing"
 	@echo "make clean | clean-runs              build files | also every run record"
 
@@ -59,7 +61,7 @@ $(YADE_STAMP): | $(VENV_STAMP)
 
 packing: $(RUN)/packing.npz
 $(RUN)/packing.npz: scenes/$(SCENE).toml | $(VENV_STAMP)
-	$(PYTHON) -m gma packing $(SCENE) --out $@ --force
+	$(PYTHON) -m gma packing $(SCENE) --out $@
 
 # A finished engine run leaves runs/<scene>/<engine>/complete; an interrupted
 # one resumes from its last complete step when the target runs again.

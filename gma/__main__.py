@@ -13,9 +13,12 @@ def _packing(args) -> int:
     out = Path(args.out)
     if out.exists() and not args.force:
         old = packing.load_packing(out)
-        print(f"{out}: exists (seed {old.seed}, relative density {old.rel_density:.6f}); "
-              f"kept (use --force to rebuild)")
-        return 0
+        if packing.matches_scene(old, sc):
+            out.touch()   # up to date for make: the scene file changed elsewhere only
+            print(f"{out}: exists and matches the scene's particles (seed {old.seed}, "
+                  f"relative density {old.rel_density:.6f}); kept")
+            return 0
+        print(f"{out}: made for other particle settings than {sc.source}; rebuilding")
     p = packing.packing_for_scene(sc, progress=(print if args.verbose else None))
     p.save(out)
     print(f"{out}: {len(p.radii)} spheres, relative density {p.rel_density:.6f}, "

@@ -168,6 +168,15 @@ def build_packing(count: int, radius: float, box, seed: int, gap: float = 1e-3,
                    seconds=time.perf_counter() - t0)
 
 
+def matches_scene(p: Packing, scene) -> bool:
+    """True when packing ``p`` is the one ``scene`` defines (count, radius, box, seed, density)."""
+    sp = scene.particles
+    return (len(p.radii) == sp.count and p.seed == sp.seed
+            and np.allclose(p.radii, sp.radius, rtol=1e-12, atol=0)
+            and np.allclose(p.box, scene.box0, rtol=1e-12, atol=0)
+            and abs(p.rel_density - sp.rel_density) < 1e-9 and p.min_gap >= 0)
+
+
 def packing_for_scene(scene, progress=None) -> Packing:
     """The packing a scene defines (same scene, same packing)."""
     p = scene.particles

@@ -63,3 +63,18 @@ def test_small_scene_packing_at_058():
     p = packing_for_scene(load(SCENES / "small.toml"))
     assert p.min_gap >= 0 and p.min_wall_gap >= 0
     assert p.rel_density == pytest.approx(0.58, rel=1e-13)
+
+
+def test_cli_keeps_a_matching_packing_and_rebuilds_another(tmp_path, tiny_scene):
+    import os
+    import time
+    from gma.__main__ import main
+    out = tmp_path / "packing.npz"
+    assert main(["packing", "tiny", "--out", str(out)]) == 0
+    first = out.read_bytes()
+    os.utime(out, (time.time() - 100, time.time() - 100))
+    old = out.stat().st_mtime
+    assert main(["packing", "tiny", "--out", str(out)]) == 0
+    assert out.read_bytes() == first and out.stat().st_mtime > old   # kept, touched for make
+    assert main(["packing", "demo", "--out", str(out)]) == 0          # other particles: rebuilt
+    assert load_packing(out).radii.size == 800
