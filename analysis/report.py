@@ -529,6 +529,27 @@ def _study_section(doc: Doc, sr: SceneRuns, out_dir: Path):
     return path
 
 
+def _size_section(body: Doc, out_dir: Path) -> None:
+    """The size effect of an ensemble (reports/<scene>/size_effect.csv from `make ensemble`)."""
+    path = out_dir / "size_effect.csv"
+    if not path.exists():
+        return
+    from analysis import sizes
+    body.h(2, "Packing size and seeds")
+    e, header, rows = sizes.densest_common(pd.read_csv(path))
+    if e is None:
+        body.p("`make ensemble` found no member with a fit table.")
+        return
+    body.p(f"Mean +/- sd over seeds at eps33 = {e:g}, the densest probe point every size "
+           "shares (C, Kn, Ks in MPa); members `runs/<scene>-seed<s>[-n<N>]/`, from `make "
+           "ensemble`.")
+    body.table(header, rows)
+    png = out_dir / "size_effect.png"
+    if png.exists():
+        body.fig(png, "C_ij and the fitted parameters against the number of spheres "
+                 "(mean +/- sd over seeds).")
+
+
 def _flags_section(doc: Doc, sr: SceneRuns):
     items = []
     for r in sr.engines.values():
@@ -661,6 +682,8 @@ def build_report(scene: str, runs=("runs",), out="reports") -> dict:
 
     from analysis import shear_modes     # issue 8: tilt against slide shear probes
     figures.update(shear_modes.section(body, scene, runs, out_dir))
+
+    _size_section(body, out_dir)
 
     pareto = _study_section(body, sr, out_dir)
     if pareto is not None:

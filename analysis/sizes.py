@@ -64,6 +64,30 @@ def size_table(scene: str, runs="runs", engine="pma") -> pd.DataFrame:
     return pd.DataFrame(rows, columns=cols)
 
 
+def densest_common(tab: pd.DataFrame) -> tuple[float | None, list, list]:
+    """(eps33, header, rows) of the size table at the densest probe point every size shares."""
+    sizes = sorted(tab["count"].unique()) if len(tab) else []
+    if not sizes:
+        return None, [], []
+    common = set.intersection(*[set(tab.loc[tab["count"] == n, "eps33"]) for n in sizes])
+    e = max(common) if common else float(tab["eps33"].max())
+    at = tab[tab["eps33"] == e]
+    rows = []
+    for n in sizes:
+        a = at[at["count"] == n].set_index("quantity")
+        cells = []
+        for q in SHOWN:
+            if q not in a.index:
+                cells.append("")
+                continue
+            scale = 1e-6 if q.startswith(("C", "K")) else 1.0
+            m, sd = a.loc[q, "mean"] * scale, a.loc[q, "sd"] * scale
+            cells.append(f"{m:.4g}" + (f" +/- {sd:.2g}" if sd == sd else ""))
+        seeds = int(a["seeds"].max()) if len(a) else 0
+        rows.append([str(n), str(seeds)] + cells)
+    return e, ["N", "seeds"] + list(SHOWN), rows
+
+
 def write_size_effect(scene: str, runs="runs", reports="reports", engine="pma") -> dict:
     tab = size_table(scene, runs, engine)
     out = Path(reports) / scene
@@ -72,30 +96,16 @@ def write_size_effect(scene: str, runs="runs", reports="reports", engine="pma") 
                                    out / "size_effect.png")
     tab.to_csv(csv_path, index=False)
     lines = [f"# Size effect: {scene} ({engine})", ""]
-    sizes = sorted(tab["count"].unique()) if len(tab) else []
-    if not sizes:
+    e, header, rows = densest_common(tab)
+    if e is None:
         lines.append("No ensemble members with a fit table were found.")
     else:
-        common = set.intersection(*[set(tab.loc[tab["count"] == n, "eps33"]) for n in sizes])
-        e = max(common) if common else float(tab["eps33"].max())
-        at = tab[tab["eps33"] == e]
         lines += [f"Mean +/- sd over seeds at eps33 = {e:g} (the densest probe point all sizes "
                   f"share); C in MPa, Kn and Ks in MPa.", "",
-                  "| N | seeds | " + " | ".join(SHOWN) + " |",
-                  "| --- | --- | " + " | ".join("---" for _ in SHOWN) + " |"]
-        for n in sizes:
-            a = at[at["count"] == n].set_index("quantity")
-            cells = []
-            for q in SHOWN:
-                if q not in a.index:
-                    cells.append("")
-                    continue
-                scale = 1e-6 if q.startswith(("C", "K")) else 1.0
-                m, s = a.loc[q, "mean"] * scale, a.loc[q, "sd"] * scale
-                cells.append(f"{m:.4g}" + (f" +/- {s:.2g}" if s == s else ""))
-            seeds = int(a["seeds"].max()) if len(a) else 0
-            lines.append(f"| {n} | {seeds} | " + " | ".join(cells) + " |")
-        _figure(at, sizes, e, png_path, scene)
+                  "| " + " | ".join(header) + " |", "| " + " | ".join("---" for _ in header) + " |"]
+        lines += ["| " + " | ".join(r) + " |" for r in rows]
+        sizes = sorted(tab["count"].unique())
+        _figure(tab[tab["eps33"] == e], sizes, e, png_path, scene)
         lines += ["", f"![size effect]({png_path.name})"]
     md_path.write_text("\n".join(lines) + "\n")
     return {"csv": csv_path, "md": md_path, "png": png_path if png_path.exists() else None}

@@ -35,3 +35,19 @@ def test_size_table_mean_and_sd_over_seeds(tmp_path):
     assert r.loc[300, "mean"] == 2.0e8
     res = sizes.write_size_effect("tiny", runs=tmp_path, reports=tmp_path / "rep")
     assert "| 300 | 1 |" in res["md"].read_text()
+
+
+def test_report_shows_the_size_effect(tmp_path):
+    from analysis.report import build_report
+    for name, count, c33 in (("tiny-seed1", 150, 1.0e8), ("tiny-seed2", 150, 3.0e8),
+                             ("tiny-seed1-n300", 300, 2.0e8)):
+        d = tmp_path / "runs" / name / "pma"
+        d.mkdir(parents=True)
+        (d / "meta.json").write_text(json.dumps({"scene": {"particles": {"count": count}}}))
+        pd.DataFrame([{"step": 5, "eps33": 0.3, "C33": c33, "Kn": 1e9, "flags": ""}]).to_csv(
+            d / "fit.csv", index=False)
+    sizes.write_size_effect("tiny", runs=tmp_path / "runs", reports=tmp_path / "reports")
+    res = build_report("tiny", runs=[tmp_path / "runs"], out=tmp_path / "reports")
+    md = res["md"].read_text()
+    assert "## Packing size and seeds" in md
+    assert "| 150 | 2 |  | 200 +/- 1.4e+02 |" in md and "| 300 | 1 |  | 200 |" in md
