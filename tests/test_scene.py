@@ -185,3 +185,10 @@ def test_random_values_in_known_keys_give_only_scene_error(section, value, data)
         from_dict(d)
     except SceneError as exc:
         assert f"{section}" in str(exc)
+
+
+def test_readme_scene_reference_is_the_generated_one():
+    from conftest import REPO
+    readme = (REPO / "README.md").read_text()
+    assert scene_mod.reference_markdown() in readme, (
+        "README's scene reference is stale: paste the output of `python -m gma scene-doc`")
