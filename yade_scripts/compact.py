@@ -56,6 +56,8 @@ if REPO not in sys.path:
 
 import numpy as np  # noqa: E402
 
+from gma.progress import format_duration  # noqa: E402
+
 
 def parse(argv):
     p = argparse.ArgumentParser(prog="yade -n -x yade_scripts/compact.py", description=__doc__.split("\n")[0])
@@ -102,15 +104,6 @@ def reexec_with_threads(threads):
     sys.stderr.flush()
     os.execvp("yade", argv)
     return True
-
-
-def fmt_time(s):
-    s = max(0.0, float(s))
-    if s < 90:
-        return f"{s:.0f} s"
-    if s < 5400:
-        return f"{s / 60:.1f} min"
-    return f"{s / 3600:.1f} h"
 
 
 def timings(prev, seconds, relax, probes, dem_steps):
@@ -343,10 +336,10 @@ def main(argv):
         per_pt = t_probe / probed_here if probed_here else 0.0
         per_step = t_relax / done
         if is_probe:
-            print(f"  probe point {n_probed} of {n_probe_pts} done in {fmt_time(probe_s)} "
+            print(f"  probe point {n_probed} of {n_probe_pts} done in {format_duration(probe_s)} "
                   f"({probe_s / (len(perturbations) * n_signs):.1f} s per probe)", flush=True)
-        print(f"  eps33 {eps:.4f} of {path[-1]}: {fmt_time(el)} so far, about "
-              f"{fmt_time(left_steps * per_step + left_pts * per_pt)} left", flush=True)
+        print(f"  eps33 {eps:.4f} of {path[-1]}: {format_duration(el)} so far, about "
+              f"{format_duration(left_steps * per_step + left_pts * per_pt)} left", flush=True)
         rec.write_meta(timings=timings(prev_t, time.time() - t_run, t_relax, t_probe, O.iter - dem0))
         if args.stop_after is not None and k >= args.stop_after:
             print(f"stopped after step {k} (--stop-after)", flush=True)
@@ -361,7 +354,7 @@ def main(argv):
         nc = sum(1 for r in csv.DictReader(fh) if r.get("converged") == "0")
     rec.write_meta(timings=tm, not_converged_steps=nc)
     complete.touch()
-    print(f"{out}: complete, {len(path)} steps, {fmt_time(tm['seconds_total'])}, {tm['dem_steps']} DEM "
+    print(f"{out}: complete, {len(path)} steps, {format_duration(tm['seconds_total'])}, {tm['dem_steps']} DEM "
           f"steps", flush=True)
 
 

@@ -62,6 +62,7 @@ from gma.conventions import PROBE_SETS, STRAIN_COLUMNS, strain_tensor
 from gma.packing import load_packing
 from gma.pma import kernel, minimize
 from gma.pma.system import VOIGT_WEIGHTS, System
+from gma.progress import format_duration
 
 ENGINE = "pma"
 ENGINE_VERSION = "gma.pma 1"
@@ -389,15 +390,6 @@ def _premap(A_prev, c_prev, x, A, c):
     return x2 + (c - c_prev)
 
 
-def _fmt_time(s: float) -> str:
-    s = max(0.0, float(s))
-    if s < 120:
-        return f"{s:.0f} s"
-    if s < 7200:
-        return f"{s / 60:.1f} min"
-    return f"{s / 3600:.1f} h"
-
-
 def compact(scene, packing_path, out_dir, resume: bool = True, verbose: bool = False,
             log=None, stop_after: int | None = None, executor=None) -> Path:
     """Run (or resume) the compaction of ``scene`` (Scene or path); returns out_dir.
@@ -557,11 +549,11 @@ def compact(scene, packing_path, out_dir, resume: bool = True, verbose: bool = F
         log(f"step {k}/{K - 1} eps33 = {eps:.4f}: E = {m['energy']:.4e} J, sigma33 = "
             f"{m['sigma'][2, 2]:.4e} Pa, residual {m['residual']:.1e}, {r.iterations} it"
             f"{'' if r.converged else ' NOT CONVERGED'} ({sec:.2f} s; elapsed "
-            f"{_fmt_time(elapsed)}, left ~{_fmt_time(per_step * left)}){probe_note}")
+            f"{format_duration(elapsed)}, left ~{format_duration(per_step * left)}){probe_note}")
         if stop_after is not None and k >= stop_after:
             return out
     total = time.perf_counter() - t_session
     writer.write_meta(timings={"last_session_s": total}, finished=time.strftime("%Y-%m-%dT%H:%M:%S%z"))
     _atomic_write(out / "complete", b"")
-    log(f"pma: {scene.name} complete ({_fmt_time(total)} this session); record in {out}")
+    log(f"pma: {scene.name} complete ({format_duration(total)} this session); record in {out}")
     return out
