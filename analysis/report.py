@@ -555,7 +555,7 @@ def _flags_section(doc: Doc, sr: SceneRuns):
     for r in sr.engines.values():
         if r.has_fit and "flags" in r.fit:
             counts: dict = {}
-            for v in r.fit["flags"].fillna("").astype(str):
+            for v in r.fit["flags"].astype(object).where(r.fit["flags"].notna(), "").astype(str):
                 for flag in filter(None, (x.strip() for x in v.split(";"))):
                     counts[flag] = counts.get(flag, 0) + 1
             if counts:
