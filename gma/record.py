@@ -340,7 +340,7 @@ def read_record(run_dir) -> Record:
         frame = pd.DataFrame(rows, columns=header)
         for col in header:
             if col in ("probe", "flag"):
-                frame[col] = frame[col].fillna("").astype(str)
+                frame[col] = frame[col].astype(object).where(frame[col].notna(), "").astype(str)
                 continue
             try:
                 frame[col] = pd.to_numeric(frame[col])
