@@ -7,7 +7,8 @@ THREADS ?=
 # Probe relaxations (gma.parallel): serial | local (a pool of WORKERS, default all cores) | dask
 # (SCHEDULER=tcp://host:port, or a LocalCluster of WORKERS processes when empty).
 # Default serial: at tiny and small a task's set-up (a yade start, ~3 s; a pma factorisation)
-# costs more than its probe (measured 2-worker/1-worker speed-up 0.53x for pma on small);
+# costs more than its probe (make bench BENCH=quick, seconds per probe point: pma small 0.15
+# serial, 1.13 on 1 worker, 0.59 on 2; YADE tiny 2.0 serial, 22 on 1 worker, 11 on 2);
 # use local or dask where one probe takes tens of seconds (YADE at paper scale).
 EXECUTOR  ?= serial
 WORKERS   ?=
