@@ -31,7 +31,7 @@ from gma import geometry, scene as scene_mod  # noqa: E402
 from gma.conventions import PROBE_SETS, strain_tensor  # noqa: E402
 from gma.packing import load_packing, packing_for_scene  # noqa: E402
 from gma.pma import driver, kernel  # noqa: E402
-from gma.pma.minimize import Factor  # noqa: E402
+from gma.pma import linalg  # noqa: E402
 from gma.pma.system import System  # noqa: E402
 
 
@@ -92,9 +92,13 @@ def bench(name: str, eps_target: float, increment: float | None, full: bool,
     t = time.perf_counter()
     H = kernel.hessian(cc, law, free=net, pp_mask=ppm, pw_mask=pwm)
     t_hess = time.perf_counter() - t
+    # the two factorisation backends on the same matrix, side by side
     t = time.perf_counter()
-    f = Factor(H, np.repeat(net, 3), 0.0)
+    f_lu = linalg.factor_symmetric(H, backend="superlu")
     t_lu = time.perf_counter() - t
+    t = time.perf_counter()
+    f_ch = linalg.factor_symmetric(H, backend="cholmod", need_indefinite=False)
+    t_ch = time.perf_counter() - t
     t = time.perf_counter()
     tan = s.tangent(x, V, sc.probes.shear_mode)
     t_tan = time.perf_counter() - t
@@ -120,7 +124,8 @@ def bench(name: str, eps_target: float, increment: float | None, full: bool,
         "increments": len(path) - 1, "contacts_pp": cc.n_pp, "contacts_pw": cc.n_pw,
         "dofs": xf.size, "hessian_nnz": H.nnz,
         "kernel_evals_per_s": evals, "hessian_assembly_s": t_hess, "lu_factor_s": t_lu,
-        "lu_nnz": f.lu.L.nnz + f.lu.U.nnz,
+        "lu_nnz": f_lu.nnz() if f_lu is not None else -1,
+        "cholmod_factor_s": t_ch, "cholmod_nnz": f_ch.nnz() if f_ch is not None else -1,
         "newton_it_per_increment": float(np.mean(its)), "lbfgs_evals_per_increment": float(np.mean(fo)),
         "s_per_increment": float(np.mean(secs)), "s_per_increment_max": float(np.max(secs)),
         "tangent_s": t_tan, "probe_relax_s": float(np.mean(probe_t)),

@@ -31,9 +31,9 @@ of ``first_order_iterations`` L-BFGS iterations per call; Newton does the
 quadratic end game.  Measured on the small scene: 10-30x faster than Newton
 alone.
 
-Newton step: H p = -g by sparse LU (SuperLU, symmetric ordering, diagonal
-pivots, so the signs of U's diagonal are the inertia: a negative pivot means
-H is not positive definite).  Where H is indefinite, ``hess_psd`` is
+Newton step: H p = -g by a sparse Cholesky (gma.pma.linalg: CHOLMOD; a
+breakdown proves H is not positive definite; SuperLU with diagonal pivots
+gives the inertia where that is needed).  Where H is indefinite, ``hess_psd`` is
 factorised instead (for ``retry_true`` iterations before H is tried again);
 without it, or if that is singular, a Levenberg shift mu I grows (x10) until
 the matrix is positive definite.  Line search: backtracking (Armijo) on the
@@ -61,9 +61,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spl
 
-ENGINE_NAMES = ("newton_sparse_lu_linesearch", "lbfgs_fallback")
+from gma.pma import linalg
+
+ENGINE_NAMES = ("newton_sparse_cholesky_linesearch", "lbfgs_fallback")
 
 
 @dataclass
@@ -91,35 +92,39 @@ class MinimizeResult:
 
 
 class Factor:
-    """An LU factorisation of (H + mu I) over a dof mask, with its inertia."""
+    """A factorisation of (H + mu I + diag(extra)) over a dof mask, with what it says of the
+    inertia (gma.pma.linalg: CHOLMOD where positive definite, else SuperLU).
 
-    def __init__(self, H: sp.spmatrix, dofs: np.ndarray, shift: float, extra=None):
+    ``need_indefinite=False``: the caller only uses positive definite factors
+    (a failed Cholesky is then not redone by SuperLU).
+    """
+
+    def __init__(self, H: sp.spmatrix, dofs: np.ndarray, shift: float, extra=None,
+                 need_indefinite: bool = True):
         self.dofs = np.array(dofs, dtype=bool, copy=True)
         self.shift = shift
         A = H if shift == 0 else H + shift * sp.eye(H.shape[0], format="csc")
         if extra is not None and np.any(extra):
             A = A + sp.diags(extra, format="csc")
-        try:
-            self.lu = spl.splu(sp.csc_matrix(A), permc_spec="MMD_AT_PLUS_A",
-                               diag_pivot_thresh=0.0, options=dict(SymmetricMode=True))
-        except RuntimeError:        # exactly singular: a zero mode without a shift
-            self.lu = None
-            self.symmetric_pivots, self.negative, self.min_pivot_ratio = False, -1, 0.0
-            return
-        piv = self.lu.U.diagonal()
-        self.symmetric_pivots = bool(np.array_equal(self.lu.perm_r, self.lu.perm_c))
-        self.negative = int(np.sum(piv < 0)) if self.symmetric_pivots else -1
-        pmax = float(np.max(np.abs(piv), initial=0.0))
-        self.min_pivot_ratio = float(np.min(np.abs(piv), initial=np.inf) / pmax) if pmax > 0 else 0.0
+        self.fact = linalg.factor_symmetric(A, need_indefinite=need_indefinite)
+        if self.fact is None:   # exactly singular, or not positive definite (and not needed)
+            self.negative, self.min_pivot_ratio = -1, 0.0
+        else:
+            self.negative, self.min_pivot_ratio = self.fact.negative, self.fact.min_pivot_ratio
+
+    @property
+    def lu(self):
+        """The factorisation (None when there is nothing to solve with)."""
+        return self.fact
 
     @property
     def positive_definite(self) -> bool:
         return self.negative == 0 and self.min_pivot_ratio > 1e-14
 
     def solve(self, b: np.ndarray) -> np.ndarray:
-        if self.lu is None:
-            raise np.linalg.LinAlgError("the matrix is exactly singular")
-        return self.lu.solve(b)
+        if self.fact is None:
+            raise np.linalg.LinAlgError("the matrix is singular or not positive definite")
+        return self.fact.solve(b)
 
     def matches(self, dofs) -> bool:
         return self.dofs.shape == dofs.shape and bool(np.array_equal(self.dofs, dofs))
@@ -131,7 +136,7 @@ def factorize(H, dofs, scale: float, shift0: float = 0.0, max_tries: int = 12,
     that makes it positive definite (the last one tried if none does)."""
     mu = shift0
     for tries in range(1, max_tries + 1):
-        f = Factor(H, dofs, mu * scale, extra)
+        f = Factor(H, dofs, mu * scale, extra, need_indefinite=tries == max_tries)
         f.tries = tries
         if f.positive_definite:
             f.mu = mu
@@ -222,7 +227,7 @@ def minimize(fun, hess, x0, residual, tol: float, max_iterations: int = 500, spl
                         fac = factorize(H, solve, scale, shift0=mu, extra=extra)
                         res.factorizations += fac.tries
                     else:
-                        f = Factor(H, solve, 0.0, extra)
+                        f = Factor(H, solve, 0.0, extra, need_indefinite=False)
                         f.mu, f.kind = 0.0, "hessian"
                         res.factorizations += 1
                         if f.positive_definite:
