@@ -187,6 +187,12 @@ SCHEMA: dict[str, dict[str, Field]] = {
                            "force and n_H (1e-3 R)^1.5, so it works with few or no contacts) is "
                            "below this.",
                            _between(0.0, 1.0, lo_open=True)),
+        "path_tolerance_factor": Field(float, 1.0,
+                                       "Steps between probe points relax to tolerance x this "
+                                       "(probe points, their probes and step 0 always to tolerance): "
+                                       "a frictionless packing keeps no memory of how loosely it was "
+                                       "relaxed on the way, only of the minimum it ends in.",
+                                       _between(1.0, 1e6)),
         "max_steps": Field(int, 200000, "Cap on DEM steps per relaxation; a capped relaxation is "
                            "recorded as not converged.", _positive_int),
         "check_every": Field(int, 200, "DEM steps between convergence and divergence checks.",

@@ -15,7 +15,8 @@ Loading path: the steps of ``scene.compaction_steps()``; the top wall moves
 down (gma.geometry.compaction_box), the lateral walls stay.  Each increment
 maps the particles affinely into the new box (``yade.affine_premap``), moves
 the walls and relaxes with the walls fixed until the equilibrium residual
-(gma.geometry.residual) is below ``yade.tolerance``, checked every
+(gma.geometry.residual) is below ``yade.tolerance`` (times
+``yade.path_tolerance_factor`` on steps that are not probe points), checked every
 ``yade.check_every`` steps, at most ``yade.max_steps`` steps (then the row says
 converged = 0).  At a probe point (``scene.probe_steps()``) the state is
 saved, every perturbation of the probe set is applied at +h (and -h for the
@@ -264,6 +265,7 @@ def main(argv):
                    solver={"damping": sc.yade.damping, "timestep_safety": sc.yade.timestep_safety,
                            "tolerance": sc.yade.tolerance, "check_every": sc.yade.check_every,
                            "max_steps": sc.yade.max_steps, "affine_premap": sc.yade.affine_premap,
+                           "path_tolerance_factor": sc.yade.path_tolerance_factor,
                            "measure": "forces and overlaps after one step with the integrator "
                                       "dead (positions unchanged)"})
 
@@ -281,7 +283,10 @@ def main(argv):
             if k > 0 and sc.yade.affine_premap:
                 sim.set_positions(yadelib.box_map(sim.A, sim.c, A1, c1, sim.positions()))
             sim.place_walls(A1, c1)
-            st, info = sim.relax(where, progress=lambda m: print(m, flush=True))
+            tight = k == 0 or k in probe_steps
+            st, info = sim.relax(where, progress=lambda m: print(m, flush=True),
+                                 tolerance=sc.yade.tolerance * (1.0 if tight else
+                                                                sc.yade.path_tolerance_factor))
         except yadelib.Divergence as exc:
             fail(3, f"{exc}; the record is intact up to step {k - 1}")
         t_relax += info["seconds"]

@@ -463,8 +463,11 @@ class Sim:
 
     # --- relaxation ---
 
-    def relax(self, where: str, progress=None, every: float = 30.0) -> tuple[State, dict]:
+    def relax(self, where: str, progress=None, every: float = 30.0,
+              tolerance: float | None = None) -> tuple[State, dict]:
         """Relax with fixed walls until residual < tolerance (checked every check_every steps).
+
+        ``tolerance`` defaults to the scene's yade.tolerance.
 
         Velocities are zeroed first (quasi-static: each increment starts at
         rest).  Returns (state, info) with info = converged, iterations (DEM
@@ -472,6 +475,7 @@ class Sim:
         ``progress(message)`` is called every ``every`` seconds of a long one.
         """
         y = self.scene.yade
+        tol = y.tolerance if tolerance is None else tolerance
         t0 = time.time()
         it0 = self.O.iter
         self.zero_velocities()
@@ -480,7 +484,7 @@ class Sim:
         self._check(st, e_start, f"{where}, before relaxing")
         steps = 0
         t_print = t0
-        while st.residual >= y.tolerance and steps < y.max_steps:
+        while st.residual >= tol and steps < y.max_steps:
             n = min(y.check_every, y.max_steps - steps)
             self.O.run(n, True)
             steps += n
@@ -489,8 +493,8 @@ class Sim:
             if progress is not None and time.time() - t_print > every:
                 t_print = time.time()
                 progress(f"  {where}: relaxing, {steps} steps, {t_print - t0:.0f} s, residual "
-                         f"{st.residual:.1e} (tolerance {y.tolerance:g}), E = {st.energy:.3e} J")
-        info = {"converged": bool(st.residual < y.tolerance), "iterations": self.O.iter - it0,
+                         f"{st.residual:.1e} (tolerance {tol:g}), E = {st.energy:.3e} J")
+        info = {"converged": bool(st.residual < tol), "tolerance": tol, "iterations": self.O.iter - it0,
                 "seconds": time.time() - t0}
         return st, info
 
