@@ -86,8 +86,7 @@ def bench_pma(size: str, workers: list[int], log) -> list[dict]:
         A, c, pts, nrm = driver._die(sc.box0, e)
         x = driver._premap(A_prev, c_prev, x, A, c)
         s.set_walls(pts, nrm, c)
-        r = s.relax(x, sc.pma.tolerance, sc.pma.max_iterations,
-                    first_order_until=driver.FIRST_ORDER_UNTIL)
+        r = driver.relax_increment(s, x, sc)
         x = r.x.reshape(-1, 3)
         A_prev, c_prev = A, c
     t_comp = time.perf_counter() - t

@@ -66,8 +66,7 @@ def bench(name: str, eps_target: float, increment: float | None, full: bool,
         x = driver._premap(A_prev, c_prev, x, A, c)
         s.set_walls(pts, nrm, c)
         t = time.perf_counter()
-        r = s.relax(x, sc.pma.tolerance, sc.pma.max_iterations,
-                    first_order_until=driver.FIRST_ORDER_UNTIL)
+        r = driver.relax_increment(s, x, sc)
         dt = time.perf_counter() - t
         if step > n_coarse or then == 0:
             secs.append(dt)

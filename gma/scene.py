@@ -206,6 +206,16 @@ SCHEMA: dict[str, dict[str, Field]] = {
                            "Equilibrium tolerance on the same residual as yade.tolerance "
                            "(max net force over gma.geometry.force_scale).", _between(0.0, 1.0, lo_open=True)),
         "max_iterations": Field(int, 500, "Newton iterations per minimisation.", _positive_int),
+        "first_order_until": Field(float, 1e-5,
+                                   "A compaction increment runs L-BFGS until the residual is below "
+                                   "this, then Newton (0: Newton from the start).",
+                                   _between(0.0, 1.0)),
+        "first_order_iterations": Field(int, 20000,
+                                        "L-BFGS evaluations per minimisation, all its first-order "
+                                        "phases together; a relaxation that runs out of them and of "
+                                        "max_iterations is recorded as not converged (at the jamming "
+                                        "transition, where nothing converges fast, this bounds the "
+                                        "cost of a step).", _positive_int),
         "probes": Field(str, "both",
                         "'hessian': exact tangent only; 'relax': nonlinear probe relaxations like "
                         "YADE; 'both'.", _one_of(("hessian", "relax", "both"))),

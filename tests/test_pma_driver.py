@@ -320,3 +320,20 @@ def test_pma_probes_setting_chooses_what_is_computed(mode, tiny_scene, tiny_pack
         assert len(rec.probes) == 0 and "C_hessian" in z and [t["step"] for t in tan] == [k]
     else:
         assert len(rec.probes) == 18 and "C_hessian" not in z and tan == []
+
+
+def test_increment_budget_is_honoured_and_reported(tiny_scene, tiny_packing):
+    """scene.pma.first_order_iterations and max_iterations bound a compaction increment; one
+    that runs out says so (converged False), it does not loop on."""
+    sc = tiny_scene.with_changes(pma={"first_order_iterations": 30, "max_iterations": 2})
+    law = kernel.Law.from_scene(sc)
+    A0, c0, _, _ = driver._die(sc.box0, 0.0)
+    A, c, pts, nrm = driver._die(sc.box0, 0.08)
+    x = driver._premap(A0, c0, tiny_packing.positions, A, c)
+    s = System(tiny_packing.radii, law, pts, nrm, c)
+    r = driver.relax_increment(s, x, sc)
+    assert not r.converged and r.residual > sc.pma.tolerance
+    assert r.fallback_iterations <= 30 + 5     # one L-BFGS iteration may evaluate a few times
+    assert r.newton_iterations <= 2
+    full = driver.relax_increment(s, x, tiny_scene)
+    assert full.converged and full.residual <= tiny_scene.pma.tolerance

@@ -85,7 +85,7 @@ def _jammed_tiny(tiny_scene, tiny_packing, eps=0.30, inc=0.03):
         A, c, pts, nrm = driver._die(tiny_scene.box0, e)
         x = driver._premap(Ap, cp, x, A, c)
         s.set_walls(pts, nrm, c)
-        r = s.relax(x, TOL, first_order_until=driver.FIRST_ORDER_UNTIL)
+        r = s.relax(x, TOL, first_order_until=1e-5)
         assert r.converged, (e, r.message)
         x = r.x.reshape(-1, 3)
         Ap, cp = A, c
@@ -130,7 +130,7 @@ def test_unjammed_state_gives_zero_stiffness_cleanly(tiny_scene, tiny_packing):
     A, c, pts, nrm = driver._die(tiny_scene.box0, 0.02)
     x = driver._premap(Ap, cp, tiny_packing.positions, A, c)
     s = System(tiny_packing.radii, law, pts, nrm, c)
-    r = s.relax(x, TOL, first_order_until=driver.FIRST_ORDER_UNTIL)
+    r = s.relax(x, TOL, first_order_until=1e-5)
     assert r.converged
     xr = r.x.reshape(-1, 3)
     assert s.rattlers(xr).all()

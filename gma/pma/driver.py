@@ -78,10 +78,18 @@ REARRANGEMENT_TOL = 0.1
 # ... and below (1 - DROP_TOL) of the prediction, or below zero, 'rearranged'
 # (an energy drop: the probe took the packing into another minimum).
 DROP_TOL = 0.5
-# Compaction increments: L-BFGS until the residual is below this, then Newton
-# (measured on the small scene: 10-30x faster than Newton alone, whose
-# factorisations are wasted on the long rearrangement paths after an increment).
-FIRST_ORDER_UNTIL = 1e-5
+# Compaction increments: L-BFGS until the residual is below scene.pma.first_order_until
+# (1e-5 by default), then Newton (measured on the small scene with SuperLU: 10-30x faster
+# than Newton alone, whose factorisations are wasted on the long rearrangement paths after
+# an increment).  Unjammed probe relaxations use the same value.
+
+
+def relax_increment(system: System, x, scene):
+    """Relax a compaction increment (or an unjammed probe) with the scene's pma budget."""
+    fou = scene.pma.first_order_until
+    return system.relax(x, scene.pma.tolerance, scene.pma.max_iterations,
+                        first_order_until=fou if fou > 0 else None,
+                        first_order_iterations=scene.pma.first_order_iterations)
 # Energy noise of a converged relaxation relative to E0 (round-off and the
 # residual tolerance): the absolute floor of the rearrangement test.
 ENERGY_NOISE = 1e-10
@@ -262,7 +270,8 @@ def _relax_one(system, A, c, x_eq, keys0, step, scene, name, unit, sign, factor,
     pts, nrm = geometry.walls(A2, c2)
     system.set_walls(pts, nrm, c2)
     r = system.relax(x2, scene.pma.tolerance, scene.pma.max_iterations, factor=factor,
-                     first_order_until=first_order_until)
+                     first_order_until=first_order_until,
+                     first_order_iterations=scene.pma.first_order_iterations)
     xr = r.x.reshape(-1, 3)
     check_state(system, xr, f"step {step}, probe {name} {sign:+d}")
     cc = system.contacts(xr)
@@ -463,8 +472,7 @@ def compact(scene, packing_path, out_dir, resume: bool = True, verbose: bool = F
         x = _premap(A_prev, c_prev, x, A, c)
         system.set_walls(pts, nrm, c)
         where = f"step {k} (eps33 = {eps:.4f})"
-        r = system.relax(x, scene.pma.tolerance, scene.pma.max_iterations,
-                         first_order_until=FIRST_ORDER_UNTIL)
+        r = relax_increment(system, x, scene)
         x = r.x.reshape(-1, 3)
         check_state(system, x, where)
         V = geometry.volume(A)
@@ -500,7 +508,7 @@ def compact(scene, packing_path, out_dir, resume: bool = True, verbose: bool = F
                 fac0 = tan.factor if tan is not None and tan.factor is not None else r.factor
                 rows = relax_probes(system, A, c, x, k, scene, factor=fac0,
                                     progress=log if verbose else None,
-                                    first_order_until=FIRST_ORDER_UNTIL if unjammed else None,
+                                    first_order_until=(scene.pma.first_order_until or None) if unjammed else None,
                                     executor=executor)
                 flag_rearrangements(rows, m["energy"], phi_e,
                                     tangent_K(tan) if tan is not None else None,
