@@ -1,7 +1,8 @@
 """`make bench`: speed figures of both engines and of the parallel probes, by packing size.
 
     .venv/bin/python benchmarks/bench.py [--sizes tiny,small,paper,15000] [--yade tiny,small]
-        [--workers 1,2] [--csv runs/bench/bench.csv] [--quick]
+        [--yade-runs paper10 [--yade-run-probes 4]] [--workers 1,2] [--csv runs/bench/bench.csv]
+        [--quick]
 
 In-house engine (gma.pma), for each size (a scene name, or a sphere count: the
 paper scene with that many spheres, same density and material): the packing,
@@ -14,7 +15,11 @@ relaxations/s, and the speed-up of the pool over one worker.
 YADE, for each --yade scene: benchmarks/bench_yade.py (its shortened compaction
 to the second probe point, then DEM steps/s and seconds per probe with -j1),
 then that checkpoint's probe point as independent `yade probe.py` tasks on a
-local pool of each --workers count (seconds per probe point, speed-up).
+local pool of each --workers count (seconds per probe point, speed-up).  For
+each --yade-runs scene the same pool figures on the first finished probe point
+of the existing run runs/<scene>/yade (its serial figure is the run's own
+probe_seconds; its steps/s the run's), so the paper scale needs no extra
+compaction.
 
 Growth with N: for each figure, the exponent a of figure ~ N^a fitted (least
 squares in log-log) over the sizes measured, printed and written as rows with
@@ -155,6 +160,50 @@ def bench_yade(name: str, workers: list[int], log, work: Path) -> list[dict]:
              "value": v} for k, v in out.items()]
 
 
+def bench_yade_run(name: str, workers: list[int], log, probes: int = 0) -> list[dict]:
+    """The parallel YADE probes on a finished probe point of an existing run (runs/<name>/yade):
+    where a shortened compaction costs too much (the paper scene), the run's own first probe
+    point checkpoint is the state.  ``probes`` > 0 keeps only that many tasks (in set order)."""
+    import csv
+    run = REPO / "runs" / name / "yade"
+    sc_path = REPO / "scenes" / f"{name}.toml"
+    sc = scene_mod.load(sc_path)
+    done = []
+    if (run / "steps.csv").exists():
+        with open(run / "steps.csv") as fh:
+            done = [r for r in csv.DictReader(fh) if r["probe_point"] in ("1", "True")]
+    if not done:
+        raise SystemExit(f"bench: {run} has no finished probe point yet; run `make compact "
+                         f"SCENE={name} ENGINE=yade` (it resumes) until one is recorded")
+    row = done[0]
+    k = int(row["step"])
+    ck = run / "state" / f"step_{k:04d}.yade.gz"
+    names = [p for p, _ in PROBE_SETS[sc.probes.set]]
+    tasks = parallel.yade_probe_tasks(sc_path, ck, k, names, sc.probes.scheme)
+    if probes:
+        tasks = tasks[:probes]
+    n_all = len(names) * len(driver.probe_signs(sc.probes.scheme))
+    serial = float(row["probe_seconds"]) * len(tasks) / n_all   # the run's own serial probes
+    tm = json.loads((run / "meta.json").read_text()).get("timings", {})
+    out = {"dem_steps_per_s": float(tm.get("dem_steps", 0)) /
+           max(float(tm.get("seconds_relax_and_probes", 0.0)), 1e-9),
+           "probe_point_s_serial": serial, "seconds_per_probe": serial / len(tasks)}
+    for w in workers:
+        with parallel.make_executor("local", workers=w, threads=True) as ex:
+            t = time.perf_counter()
+            ex.map(parallel.yade_probe_task, tasks)
+            out[f"probe_point_s_{w}w"] = time.perf_counter() - t
+    out["probe_relaxations_per_s"] = len(tasks) / out["probe_point_s_serial"]
+    for w in workers:
+        if w != 1 and 1 in workers:
+            out[f"speedup_{w}w_over_1w"] = out["probe_point_s_1w"] / out[f"probe_point_s_{w}w"]
+    n = sc.particles.count
+    log(f"yade {name} ({n} spheres, run's step {k}, {len(tasks)} probes): "
+        + ", ".join(f"{key} = {v:.4g}" for key, v in out.items()))
+    return [{"engine": "yade", "scene": name, "particles": n, "probes": len(tasks), "figure": key,
+             "value": v} for key, v in out.items()]
+
+
 def growth(rows: list[dict]) -> list[dict]:
     """Exponent a of figure ~ N^a per engine and figure (two or more sizes, positive values)."""
     out = []
@@ -179,6 +228,11 @@ def main(argv=None) -> int:
     ap.add_argument("--sizes", default="tiny,small,paper,15000",
                     help="pma sizes: scene names or sphere counts (paper scene with N spheres)")
     ap.add_argument("--yade", default="tiny,small", help="YADE scenes ('' for none)")
+    ap.add_argument("--yade-runs", default="",
+                    help="YADE pool figures on the first probe point of these existing runs "
+                         "(runs/<scene>/yade), e.g. paper10")
+    ap.add_argument("--yade-run-probes", type=int, default=0,
+                    help="with --yade-runs: time only this many probes (0: the whole set)")
     ap.add_argument("--workers", default="1,2")
     ap.add_argument("--csv", default=str(REPO / "runs" / "bench" / "bench.csv"))
     ap.add_argument("--quick", action="store_true", help="sizes tiny,small; YADE tiny")
@@ -200,6 +254,9 @@ def main(argv=None) -> int:
         write_csv(args.csv, rows + growth(rows))
     for name in [s for s in args.yade.split(",") if s]:
         rows += bench_yade(name, workers, log, work)
+        write_csv(args.csv, rows + growth(rows))
+    for name in [s for s in args.yade_runs.split(",") if s]:
+        rows += bench_yade_run(name, workers, log, args.yade_run_probes)
         write_csv(args.csv, rows + growth(rows))
     g = growth(rows)
     write_csv(args.csv, rows + g)
