@@ -128,6 +128,20 @@ def bench_pma(size: str, workers: list[int], log) -> list[dict]:
              "figure": k, "value": v} for k, v in out.items()]
 
 
+def _yade_pool_figures(tasks: list[dict], workers: list[int], out: dict) -> None:
+    """Seconds per probe point on a local pool of each worker count, relaxations/s, speed-ups
+    (into ``out``, which holds the serial figure)."""
+    for w in workers:
+        with parallel.make_executor("local", workers=w, threads=True) as ex:
+            t = time.perf_counter()
+            ex.map(parallel.yade_probe_task, tasks)
+            out[f"probe_point_s_{w}w"] = time.perf_counter() - t
+    out["probe_relaxations_per_s"] = len(tasks) / out["probe_point_s_serial"]
+    for w in workers:
+        if w != 1 and 1 in workers:
+            out[f"speedup_{w}w_over_1w"] = out["probe_point_s_1w"] / out[f"probe_point_s_{w}w"]
+
+
 def bench_yade(name: str, workers: list[int], log, work: Path) -> list[dict]:
     import csv
     import bench_yade as by
@@ -146,15 +160,7 @@ def bench_yade(name: str, workers: list[int], log, work: Path) -> list[dict]:
            "median_steps_per_probe": float(res["median_steps_per_probe"])}
     names = [p for p, _ in PROBE_SETS[sc.probes.set]]
     tasks = parallel.yade_probe_tasks(vpath, ck, last, names, sc.probes.scheme)
-    for w in workers:
-        with parallel.make_executor("local", workers=w, threads=True) as ex:
-            t = time.perf_counter()
-            ex.map(parallel.yade_probe_task, tasks)
-            out[f"probe_point_s_{w}w"] = time.perf_counter() - t
-    out["probe_relaxations_per_s"] = len(tasks) / out["probe_point_s_serial"]
-    for w in workers:
-        if w != 1 and 1 in workers:
-            out[f"speedup_{w}w_over_1w"] = out["probe_point_s_1w"] / out[f"probe_point_s_{w}w"]
+    _yade_pool_figures(tasks, workers, out)
     log(f"yade {name} ({n} spheres): " + ", ".join(f"{k} = {v:.4g}" for k, v in out.items()))
     return [{"engine": "yade", "scene": name, "particles": n, "probes": len(tasks), "figure": k,
              "value": v} for k, v in out.items()]
@@ -188,15 +194,7 @@ def bench_yade_run(name: str, workers: list[int], log, probes: int = 0) -> list[
     out = {"dem_steps_per_s": float(tm.get("dem_steps", 0)) /
            max(float(tm.get("seconds_relax_and_probes", 0.0)), 1e-9),
            "probe_point_s_serial": serial, "seconds_per_probe": serial / len(tasks)}
-    for w in workers:
-        with parallel.make_executor("local", workers=w, threads=True) as ex:
-            t = time.perf_counter()
-            ex.map(parallel.yade_probe_task, tasks)
-            out[f"probe_point_s_{w}w"] = time.perf_counter() - t
-    out["probe_relaxations_per_s"] = len(tasks) / out["probe_point_s_serial"]
-    for w in workers:
-        if w != 1 and 1 in workers:
-            out[f"speedup_{w}w_over_1w"] = out["probe_point_s_1w"] / out[f"probe_point_s_{w}w"]
+    _yade_pool_figures(tasks, workers, out)
     n = sc.particles.count
     log(f"yade {name} ({n} spheres, run's step {k}, {len(tasks)} probes): "
         + ", ".join(f"{key} = {v:.4g}" for key, v in out.items()))
