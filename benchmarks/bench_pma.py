@@ -1,14 +1,23 @@
 """Speed of the in-house engine (gma.pma): figures printed, never asserted.
 
     .venv/bin/python benchmarks/bench_pma.py [--scenes tiny,small,paper] [--eps 0.10]
-        [--increment 0.005] [--then 3] [--csv out.csv] [--full]
+        [--increment 0.005] [--then 3] [--load-state F] [--csv out.csv] [--full]
 
 For each scene: the packing (runs/<scene>/packing.npz if present, else built
 with gma.packing.packing_for_scene), compaction to eps33 = --eps with the
 driver's relaxation (Newton iterations and seconds per increment), then at
 that state: kernel evaluations per second (energy + gradient), Hessian
-assembly and sparse LU factorisation times, one Hessian tangent, and the
-relaxation of each probe of the scene's set at +h (seconds per probe).
+assembly and the factorisation times of both backends (SuperLU and CHOLMOD, the
+same matrix one after the other), one Hessian tangent, and the relaxation of
+each probe of the scene's set at +h (seconds per probe).  ``--load-state``
+starts from a real run's state at --eps instead (the paper scale past the
+jamming transition, which a coarse approach crosses only slowly), e.g.
+
+    .venv/bin/python benchmarks/bench_pma.py --scenes paper --eps 0.09 --then 2 \
+        --load-state benchmarks/states/paper_eps0.09.npz
+
+(that file: step 18 of a pma run of the paper scene with pma.probes = 'hessian',
+first_order_iterations = 5000, max_iterations = 60; converged, residual 3.8e-11).
 ``--full`` also runs the whole study (python -m gma.pma compact) into a
 temporary directory and reports its wall time.
 """
@@ -46,19 +55,37 @@ def packing(sc):
     return pk, time.perf_counter() - t
 
 
+def _mean(values) -> float:
+    return float(np.mean(values)) if len(values) else float("nan")
+
+
+def load_positions(path: str) -> np.ndarray:
+    """Positions (N, 3) from a .npy array or a run's state/step_NNNN.npz checkpoint."""
+    if path.endswith(".npy"):
+        return np.load(path).reshape(-1, 3)
+    return driver.load_checkpoint(Path(path))
+
+
 def bench(name: str, eps_target: float, increment: float | None, full: bool,
-          then: int = 0, save_state: str | None = None) -> dict:
+          then: int = 0, save_state: str | None = None, load_state: str | None = None) -> dict:
     sc = scene_mod.load(REPO / "scenes" / f"{name}.toml")
     pk, t_pack = packing(sc)
     law = kernel.Law.from_scene(sc)
     inc = increment or sc.loading.increment
-    path = [round(i * inc, 12) for i in range(int(round(eps_target / inc)) + 1)]
+    if load_state:
+        # a state of a real run at eps_target (e.g. past the jamming transition, which a
+        # coarse approach crosses only at great cost); no approach is timed
+        x = load_positions(load_state)
+        path = [eps_target]
+        A_prev, c_prev, pts, nrm = driver._die(sc.box0, eps_target)
+    else:
+        path = [round(i * inc, 12) for i in range(int(round(eps_target / inc)) + 1)]
+        x = pk.positions.copy()
+        A_prev, c_prev, pts, nrm = driver._die(sc.box0, 0.0)
     # --then: more increments of the scene's own size after the target (per-increment
     # figures of the real path, past a coarse approach)
     path += [round(path[-1] + (k + 1) * sc.loading.increment, 12) for k in range(then)]
     n_coarse = len(path) - 1 - then
-    x = pk.positions.copy()
-    A_prev, c_prev, pts, nrm = driver._die(sc.box0, 0.0)
     s = System(pk.radii, law, pts, nrm, c_prev)
     its, secs, fo = [], [], []
     for step, e in enumerate(path[1:], start=1):
@@ -68,7 +95,7 @@ def bench(name: str, eps_target: float, increment: float | None, full: bool,
         t = time.perf_counter()
         r = driver.relax_increment(s, x, sc)
         dt = time.perf_counter() - t
-        if step > n_coarse or then == 0:
+        if step > n_coarse or then == 0 or load_state:
             secs.append(dt)
             its.append(r.newton_iterations)
             fo.append(r.fallback_iterations)
@@ -125,8 +152,8 @@ def bench(name: str, eps_target: float, increment: float | None, full: bool,
         "kernel_evals_per_s": evals, "hessian_assembly_s": t_hess, "lu_factor_s": t_lu,
         "lu_nnz": f_lu.nnz() if f_lu is not None else -1,
         "cholmod_factor_s": t_ch, "cholmod_nnz": f_ch.nnz() if f_ch is not None else -1,
-        "newton_it_per_increment": float(np.mean(its)), "lbfgs_evals_per_increment": float(np.mean(fo)),
-        "s_per_increment": float(np.mean(secs)), "s_per_increment_max": float(np.max(secs)),
+        "newton_it_per_increment": _mean(its), "lbfgs_evals_per_increment": _mean(fo),
+        "s_per_increment": _mean(secs), "s_per_increment_max": float(np.max(secs, initial=np.nan)),
         "tangent_s": t_tan, "probe_relax_s": float(np.mean(probe_t)),
         "probe_relax_s_max": float(np.max(probe_t)), "probe_newton_it": float(np.mean(probe_it)),
         "C33_hessian_Pa": float(tan.hessian[2, 2]),
@@ -152,13 +179,17 @@ def main(argv=None) -> int:
                          "per-increment figures are theirs")
     ap.add_argument("--save-state", default=None,
                     help="save the measured state's positions (.npy; SCENE is replaced)")
+    ap.add_argument("--load-state", default=None,
+                    help="start from these positions at --eps (.npy, or a pma run's "
+                         "state/step_NNNN.npz; SCENE is replaced) instead of compacting to it")
     ap.add_argument("--full", action="store_true", help="also time the whole study")
     args = ap.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     rows = []
     for name in args.scenes.split(","):
         r = bench(name, args.eps, args.increment, args.full, args.then,
-                  args.save_state.replace("SCENE", name) if args.save_state else None)
+                  args.save_state.replace("SCENE", name) if args.save_state else None,
+                  args.load_state.replace("SCENE", name) if args.load_state else None)
         rows.append(r)
         print(f"{name}: " + ", ".join(f"{k} = {v:.4g}" if isinstance(v, float) else f"{k} = {v}"
                                       for k, v in r.items()), flush=True)
