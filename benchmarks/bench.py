@@ -6,7 +6,9 @@
 
 In-house engine (gma.pma), for each size (a scene name, or a sphere count: the
 paper scene with that many spheres, same density and material): the packing,
-a coarse compaction to eps33 = 0.10 (increments of 0.02), then at that state
+a coarse compaction to eps33 = 0.10 (increments of 0.02) or, where --states
+holds a converged state of that size (<scene>_eps<E>.npz, e.g.
+benchmarks/states/paper_eps0.09.npz), that state, then at that state
 kernel evaluations/s (energy + gradient), and one probe point (the scene's
 probe set and scheme) relaxed serially in this process and as tasks on a local
 pool (gma.parallel) of each --workers count: seconds per probe point, probe
@@ -74,7 +76,21 @@ def packing(sc):
     return packing_for_scene(sc)
 
 
-def bench_pma(size: str, workers: list[int], log) -> list[dict]:
+def saved_state(sc, states: Path | None):
+    """(eps33, positions) of a converged state kept for this size (``<scene>_eps<E>.npz`` in
+    ``states``, a pma checkpoint), or None.  Past the jamming transition a coarse approach
+    costs minutes per increment at the paper scale."""
+    if states is None:
+        return None
+    found = sorted(states.glob(f"{sc.name}_eps*.npz"))
+    if not found:
+        return None
+    f = found[0]
+    eps = float(f.stem.split("_eps")[1])
+    return eps, driver.load_checkpoint(f), f
+
+
+def bench_pma(size: str, workers: list[int], log, states: Path | None = None) -> list[dict]:
     sc = size_scene(size)
     n = sc.particles.count
     t = time.perf_counter()
@@ -86,8 +102,14 @@ def bench_pma(size: str, workers: list[int], log) -> list[dict]:
     x = pk.positions.copy()
     r = None
     t = time.perf_counter()
-    for k in range(1, int(round(EPS / INCREMENT)) + 1):
-        e = round(k * INCREMENT, 12)
+    kept = saved_state(sc, states)
+    path = [round(k * INCREMENT, 12) for k in range(1, int(round(EPS / INCREMENT)) + 1)]
+    if kept is not None:
+        eps, x, f = kept
+        path = [eps]
+        A_prev, c_prev, _, _ = driver._die(sc.box0, eps)
+        log(f"pma {sc.name}: starting from the kept state {f.name} (eps33 {eps}), no approach")
+    for e in path:
         A, c, pts, nrm = driver._die(sc.box0, e)
         x = driver._premap(A_prev, c_prev, x, A, c)
         s.set_walls(pts, nrm, c)
@@ -102,7 +124,9 @@ def bench_pma(size: str, workers: list[int], log) -> list[dict]:
         s.fun(xf + (k + 1) * 1e-15 * s.radius)
     evals = n_eval / (time.perf_counter() - t)
     n_probes = len(PROBE_SETS[sc.probes.set]) * len(driver.probe_signs(sc.probes.scheme))
-    out = {"kernel_evals_per_s": evals, "packing_s": t_pack, "compaction_s": t_comp}
+    out = {"kernel_evals_per_s": evals, "packing_s": t_pack}
+    if kept is None:        # the coarse approach's cost (not comparable with a kept state's)
+        out["compaction_s"] = t_comp
     t = time.perf_counter()
     rows_serial = driver.relax_probes(s, A, c, x, 1, sc, factor=r.factor)
     out["probe_point_s_serial"] = time.perf_counter() - t
@@ -122,7 +146,7 @@ def bench_pma(size: str, workers: list[int], log) -> list[dict]:
         for w in workers:
             if w != 1:
                 out[f"speedup_{w}w_over_1w"] = out["probe_point_s_1w"] / out[f"probe_point_s_{w}w"]
-    log(f"pma {sc.name} ({n} spheres, eps33 {EPS}): "
+    log(f"pma {sc.name} ({n} spheres, eps33 {path[-1]}): "
         + ", ".join(f"{k} = {v:.4g}" for k, v in out.items()))
     return [{"engine": "pma", "scene": sc.name, "particles": n, "probes": n_probes,
              "figure": k, "value": v} for k, v in out.items()]
@@ -231,6 +255,9 @@ def main(argv=None) -> int:
                          "(runs/<scene>/yade), e.g. paper10")
     ap.add_argument("--yade-run-probes", type=int, default=0,
                     help="with --yade-runs: time only this many probes (0: the whole set)")
+    ap.add_argument("--states", default=str(REPO / "benchmarks" / "states"),
+                    help="folder of kept converged states <scene>_eps<E>.npz for the pma sizes "
+                         "('' : always compact)")
     ap.add_argument("--workers", default="1,2")
     ap.add_argument("--csv", default=str(REPO / "runs" / "bench" / "bench.csv"))
     ap.add_argument("--quick", action="store_true", help="sizes tiny,small; YADE tiny")
@@ -248,7 +275,7 @@ def main(argv=None) -> int:
     log(f"bench: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f} at start")
     rows = []
     for size in [s for s in args.sizes.split(",") if s]:
-        rows += bench_pma(size, workers, log)
+        rows += bench_pma(size, workers, log, Path(args.states) if args.states else None)
         write_csv(args.csv, rows + growth(rows))
     for name in [s for s in args.yade.split(",") if s]:
         rows += bench_yade(name, workers, log, work)
