@@ -26,6 +26,10 @@ from gma.conventions import PROBE_SCHEMES, PROBE_SETS
 from gma.hertz import WALL_LAWS
 
 
+def _normal(v):
+    return list(v) if isinstance(v, tuple) else v
+
+
 class SceneError(ValueError):
     """A scene file is malformed; the message names the key and what is allowed."""
 
@@ -301,10 +305,24 @@ class Scene:
             out[section] = {k: list(v) if isinstance(v, tuple) else v for k, v in values.items()}
         return out
 
+    def explicit_dict(self) -> dict:
+        """The settings that differ from the schema's defaults (what the hash covers)."""
+        out = {}
+        for section, values in self.to_dict().items():
+            fields = SCHEMA[section]
+            kept = {k: v for k, v in values.items()
+                    if fields[k].default is REQUIRED or _normal(fields[k].default) != v}
+            if kept:
+                out[section] = kept
+        return out
+
     @property
     def hash(self) -> str:
-        """sha256 (first 16 hex digits) of the normalised content: identifies the run."""
-        text = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+        """sha256 (first 16 hex digits) of the settings that differ from the defaults.
+
+        Identifies the run: a new setting whose default keeps the old behaviour
+        leaves the hash, and so the records made before it, unchanged."""
+        text = json.dumps(self.explicit_dict(), sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
     # --- derived geometry, used by both engines ---

@@ -192,3 +192,21 @@ def test_readme_scene_reference_is_the_generated_one():
     readme = (REPO / "README.md").read_text()
     assert scene_mod.reference_markdown() in readme, (
         "README's scene reference is stale: paste the output of `python -m gma scene-doc`")
+
+
+def test_hash_covers_only_settings_that_differ_from_the_defaults():
+    a = from_dict(base())
+    d = base()
+    d["pma"] = {"first_order_iterations": scene_mod.SCHEMA["pma"]["first_order_iterations"].default}
+    assert from_dict(d).hash == a.hash
+    assert "pma" not in from_dict(d).explicit_dict()
+    d["pma"]["first_order_iterations"] = 7
+    assert from_dict(d).hash != a.hash
+    assert from_dict(d).explicit_dict()["pma"] == {"first_order_iterations": 7}
+
+
+def test_hash_of_a_shipped_scene_is_pinned():
+    """A record remembers its scene by this hash: a new setting (with a default that keeps the
+    old behaviour) must not change it, or every record made before stops resuming."""
+    from conftest import REPO
+    assert scene_mod.load(REPO / "scenes" / "tiny.toml").hash == "62145201882b458a"
