@@ -75,8 +75,11 @@ def test_cut_in_the_middle_of_a_row(tmp_path, tiny_scene):
     path = tmp_path / "r" / "steps.csv"
     text = path.read_text()
     path.write_text(text[: len(text) - 7])        # the last row loses its end
-    with pytest.warns(UserWarning, match=r"steps.csv: row 3"):
+    with pytest.warns(UserWarning) as caught:
         rec = read_record(tmp_path / "r")
+    messages = [str(w.message) for w in caught]
+    assert any("steps.csv: row 3" in m for m in messages)
+    assert any("probes.csv" in m and "[2] were dropped" in m for m in messages)
     assert rec.steps["step"].tolist() == [0, 1]
     # the probe rows of the lost step are dropped too, with a warning naming the step
     assert set(rec.probes["step"]) == {0, 1}
