@@ -171,3 +171,26 @@ def test_huge_overlaps_near_relative_density_099(tiny_scene, tiny_packing):
     E0 = sum(kernel.energies(cc, s.law))
     C33 = (E[0] + E[1] - 2 * E0) / (h * h * V)
     assert C33 == pytest.approx(t.hessian[2, 2], rel=1e-3)
+
+
+def test_crawling_newton_stops_once_the_first_order_budget_is_spent():
+    """A Hessian 1000x too soft: every Newton step is cut to alpha ~ 1e-3 and the energy drops
+    5 % a step.  With the L-BFGS budget spent, max_crawl such steps end the call, reported as
+    not converged; with max_crawl out of reach it crawls on to max_iterations."""
+    w = np.logspace(0, 6, 40)       # ill-conditioned: three L-BFGS iterations do not solve it
+
+    def fun(x):
+        return float(w @ (x * x)), 2 * w * x
+
+    def soft_hess(x, dofs):
+        return sp.diags(2e-3 * w[dofs], format="csc")
+
+    x0 = np.ones(40)
+    res = lambda x, g: float(np.abs(g).max())
+    kw = dict(block=1, first_order_until=1e-30, first_order_iterations=3, max_iterations=200,
+              extrapolate=False)
+    r = minimize(fun, soft_hess, x0, res, 1e-12, max_crawl=10, **kw)
+    assert not r.converged and "crawled" in r.message
+    assert r.newton_iterations <= 12 + 3
+    r_long = minimize(fun, soft_hess, x0, res, 1e-12, max_crawl=10 ** 6, **kw)
+    assert r_long.iterations == 200 and not r_long.converged

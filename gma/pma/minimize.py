@@ -28,7 +28,9 @@ rough path of rearrangements, where a factorisation per step is wasted), and
 again for two decades of residual whenever damped Newton crawls (three steps
 in a row with alpha < 1/4, e.g. at the jamming transition), within a total
 of ``first_order_iterations`` L-BFGS iterations per call; Newton does the
-quadratic end game.  Measured on the small scene: 10-30x faster than Newton
+quadratic end game.  Once that budget is spent, ``max_crawl`` crawling steps
+in a row end the call (not converged): at the paper scale's jamming
+transition 500 such Newton steps cost 4 minutes and gained nothing.  Measured on the small scene: 10-30x faster than Newton
 alone.
 
 Newton step: H p = -g by a sparse Cholesky (gma.pma.linalg: CHOLMOD; a
@@ -181,7 +183,7 @@ def minimize(fun, hess, x0, residual, tol: float, max_iterations: int = 500, spl
              reuse_rate: float = 0.1, max_failures: int = 3, fallback_iterations: int = 200,
              hess_psd=None, retry_true: int = 2, first_order_until=None,
              first_order_iterations: int = 20000, x_scale=None, extrapolate: bool = True, max_extrapolation: float = 3.0,
-             callback=None) -> MinimizeResult:
+             max_crawl: int = 20, callback=None) -> MinimizeResult:
     """Minimise fun from x0 until residual(x, g) <= tol (see the module docstring)."""
     t0 = time.perf_counter()
     x = np.array(x0, dtype=float, copy=True)
@@ -318,6 +320,12 @@ def minimize(fun, hess, x0, residual, tol: float, max_iterations: int = 500, spl
         # damped Newton crawling (contacts closing along the step, the jamming
         # transition): back to cheap L-BFGS iterations for two decades of residual
         short = short + 1 if alpha < 0.25 else 0
+        if first_order_until is not None and budget <= 0 and short >= max_crawl:
+            # the L-BFGS budget is spent and Newton makes no headway (the jamming
+            # transition): more iterations here only cost time
+            res.message = (f"not converged: damped Newton crawled {short} steps in a row "
+                           f"(alpha < 1/4) after the L-BFGS budget was spent")
+            break
         if first_order_until is not None and short >= 3 and res.residual > tol and budget > 0:
             short = 0
             used = res.fallback_iterations
