@@ -5,8 +5,11 @@ steps.csv) :func:`fit_record`
 
 1. reconstructs C from the probe energies (:func:`gma.probes.stiffness_from_probes`):
    E_0 = steps.energy, V = steps.volume (the reference volume of the point),
-   sigma = (sigma11, sigma22, sigma33) from the walls (shear taken as 0: the
-   walls are frictionless), the scheme of the scene (meta.scene.probes.scheme;
+   sigma = the full wall stress of the step's contacts file
+   (:func:`wall_stress_from_contacts`: frictionless walls still give shear
+   stress through the moment of their forces), or (sigma11, sigma22, sigma33)
+   from steps.csv with the shear taken as 0 where there is no contacts file,
+   the scheme of the scene (meta.scene.probes.scheme;
    if the rows do not fit it, the scheme the rows allow);
 2. fits the five GMA parameters to it (:func:`gma.fit.fit`), with the probe
    error estimates as measurement errors;
@@ -46,7 +49,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from gma import micro
+from gma import geometry, micro
 from gma.conventions import VOIGT_LABELS
 from gma.fit import ORTHO9, PARAM_NAMES, TI6, fit
 from gma.probes import DEFAULT_ENERGY_NOISE, stiffness_from_probes
@@ -59,10 +62,33 @@ def _scheme(meta: dict) -> str | None:
     return (sc.get("probes") or {}).get("scheme")
 
 
-def _probe_point(rows: pd.DataFrame, step_row, scheme, energy_noise):
+def wall_stress_from_contacts(contacts) -> np.ndarray | None:
+    """(3, 3) Pa, compression positive: gma.geometry.wall_stress of a contacts file's wall rows.
+
+    Frictionless walls push along their normals only, yet the stress has shear
+    components: the wall forces are not spread evenly over a wall (their moment),
+    0.3-0.5 % of sigma_33 in the paper-sized box.  A one-sided probe needs them: a
+    shear probe's first-order energy 2 sigma_23 h V is then 10^4-10^5 times its
+    second-order one, and taking sigma_23 = 0 puts that into C44.  None when the
+    file lacks what is needed (positions, or wall rows)."""
+    need = ("id1", "id2", "branch", "normal", "fn", "positions", "volume")
+    if contacts is None or any(k not in contacts for k in need):
+        return None
+    wall = np.asarray(contacts["id2"]) < 0
+    if not wall.any():
+        return None
+    x = np.asarray(contacts["positions"], float)[np.asarray(contacts["id1"])[wall]]
+    points = x + np.asarray(contacts["branch"], float)[wall]
+    on_wall = np.asarray(contacts["fn"], float)[wall, None] * np.asarray(contacts["normal"], float)[wall]
+    return geometry.wall_stress(on_wall, points, float(contacts["volume"]))
+
+
+def _probe_point(rows: pd.DataFrame, step_row, scheme, energy_noise, contacts=None):
     E0 = float(step_row["energy"])
     V = float(step_row["volume"])
-    sigma = [float(step_row[k]) for k in ("sigma11", "sigma22", "sigma33")]
+    full = wall_stress_from_contacts(contacts)
+    sigma = full if full is not None else [float(step_row[k]) for k in
+                                           ("sigma11", "sigma22", "sigma33")]
     try:
         return stiffness_from_probes(rows, E0, V, sigma=sigma, scheme=scheme,
                                      energy_noise=energy_noise), []
@@ -82,7 +108,7 @@ def fit_row(step_row, rows: pd.DataFrame, scheme=None, contacts=None,
     out: dict = {"step": int(step_row["step"]), "eps33": float(step_row["eps33"]),
                  "rel_density": float(step_row["rel_density"])}
     flags: list[str] = []
-    pr, notes = _probe_point(rows, step_row, scheme, energy_noise)
+    pr, notes = _probe_point(rows, step_row, scheme, energy_noise, contacts)
     if pr is None:
         flags += ["probe_error", "no_load_bearing"]
         C = np.zeros((6, 6))

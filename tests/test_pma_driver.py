@@ -337,3 +337,27 @@ def test_increment_budget_is_honoured_and_reported(tiny_scene, tiny_packing):
     assert r.newton_iterations <= 2
     full = driver.relax_increment(s, x, tiny_scene)
     assert full.converged and full.residual <= tiny_scene.pma.tolerance
+
+
+def test_one_sided_probes_need_the_walls_shear_stress(tiny_run, tiny_scene):
+    """Frictionless walls still carry shear stress (the moment of their normal forces): the
+    one-sided scheme must subtract its first-order energy.  With the full wall stress of the
+    contacts file the +h rows of the run give the Hessian's shear stiffness to the O(h) of a
+    one-sided difference; with the shear stress taken as 0 they are off by 2 sigma_23 / h."""
+    from gma import fitrun
+
+    rec = read_record(tiny_run["dir"])
+    k = tiny_scene.probe_steps()[-1]
+    rows = rec.probes[(rec.probes["step"] == k) & (rec.probes["sign"] == 1)]
+    st = rec.steps[rec.steps["step"] == k].iloc[0]
+    contacts = rec.contacts(k)
+    sigma = fitrun.wall_stress_from_contacts(contacts)
+    np.testing.assert_allclose(sigma, contacts["sigma"], rtol=0, atol=1e-9 * np.abs(sigma).max())
+    assert np.abs(sigma[1, 2]) > 1e-4 * sigma[2, 2]          # there is shear stress to miss
+    H = contacts["C_hessian"]
+    with_shear, _ = fitrun._probe_point(rows, st, "one-sided", 1e-12, contacts)
+    without, _ = fitrun._probe_point(rows, st, "one-sided", 1e-12, None)
+    for i in (3, 4, 5):
+        assert abs(with_shear.C[i, i] - H[i, i]) <= 0.05 * H[i, i], (i, with_shear.C[i, i], H[i, i])
+    worst = max(abs(without.C[i, i] - H[i, i]) / H[i, i] for i in (3, 4, 5))
+    assert worst > 0.5
