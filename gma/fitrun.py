@@ -7,7 +7,8 @@ steps.csv) :func:`fit_record`
    E_0 = steps.energy, V = steps.volume (the reference volume of the point),
    sigma = the full wall stress of the step's contacts file
    (:func:`wall_stress_from_contacts`: frictionless walls still give shear
-   stress through the moment of their forces), or (sigma11, sigma22, sigma33)
+   stress through the moment of their forces; with probes.shear_mode 'slide'
+   its normal part only, since the box then does not shear), or (sigma11, sigma22, sigma33)
    from steps.csv with the shear taken as 0 where there is no contacts file,
    the scheme of the scene (meta.scene.probes.scheme;
    if the rows do not fit it, the scheme the rows allow);
@@ -83,10 +84,19 @@ def wall_stress_from_contacts(contacts) -> np.ndarray | None:
     return geometry.wall_stress(on_wall, points, float(contacts["volume"]))
 
 
-def _probe_point(rows: pd.DataFrame, step_row, scheme, energy_noise, contacts=None):
+def _shear_mode(meta: dict) -> str:
+    sc = (meta or {}).get("scene") or {}
+    return (sc.get("probes") or {}).get("shear_mode", "tilt")
+
+
+def _probe_point(rows: pd.DataFrame, step_row, scheme, energy_noise, contacts=None,
+                 shear_mode: str = "tilt"):
     E0 = float(step_row["energy"])
     V = float(step_row["volume"])
     full = wall_stress_from_contacts(contacts)
+    if full is not None and shear_mode == "slide":
+        # the box takes only the normal part of a probe: the walls do no work in shear
+        full = np.diag(np.diag(full))
     sigma = full if full is not None else [float(step_row[k]) for k in
                                            ("sigma11", "sigma22", "sigma33")]
     try:
@@ -103,12 +113,13 @@ def _probe_point(rows: pd.DataFrame, step_row, scheme, energy_noise, contacts=No
 
 
 def fit_row(step_row, rows: pd.DataFrame, scheme=None, contacts=None,
-            energy_noise: float = DEFAULT_ENERGY_NOISE) -> tuple[dict, list]:
+            energy_noise: float = DEFAULT_ENERGY_NOISE, shear_mode: str = "tilt"
+            ) -> tuple[dict, list]:
     """One fit.csv row (dict) for a probe point, and notes (list of str)."""
     out: dict = {"step": int(step_row["step"]), "eps33": float(step_row["eps33"]),
                  "rel_density": float(step_row["rel_density"])}
     flags: list[str] = []
-    pr, notes = _probe_point(rows, step_row, scheme, energy_noise, contacts)
+    pr, notes = _probe_point(rows, step_row, scheme, energy_noise, contacts, shear_mode)
     if pr is None:
         flags += ["probe_error", "no_load_bearing"]
         C = np.zeros((6, 6))
@@ -182,6 +193,7 @@ def fit_record(record, energy_noise: float = DEFAULT_ENERGY_NOISE) -> pd.DataFra
     steps = record.steps
     probes = record.probes
     scheme = _scheme(getattr(record, "meta", {}))
+    shear_mode = _shear_mode(getattr(record, "meta", {}))
     contact_steps = set()
     if hasattr(record, "contact_steps"):
         contact_steps = set(int(s) for s in record.contact_steps())
@@ -197,7 +209,7 @@ def fit_record(record, energy_noise: float = DEFAULT_ENERGY_NOISE) -> pd.DataFra
         if s not in step_rows:
             continue
         contacts = record.contacts(s) if s in contact_steps else None
-        row, _ = fit_row(step_rows[s], by_step[s], scheme, contacts, energy_noise)
+        row, _ = fit_row(step_rows[s], by_step[s], scheme, contacts, energy_noise, shear_mode)
         rows.append(row)
     table = pd.DataFrame(rows)
     micro_cols = [c for c in table.columns if c.startswith("micro_")]

@@ -361,3 +361,6 @@ def test_one_sided_probes_need_the_walls_shear_stress(tiny_run, tiny_scene):
         assert abs(with_shear.C[i, i] - H[i, i]) <= 0.05 * H[i, i], (i, with_shear.C[i, i], H[i, i])
     worst = max(abs(without.C[i, i] - H[i, i]) / H[i, i] for i in (3, 4, 5))
     assert worst > 0.5
+    # in slide mode the box does not shear, so the walls' shear stress does no work
+    slide, _ = fitrun._probe_point(rows, st, "one-sided", 1e-12, contacts, "slide")
+    np.testing.assert_allclose(slide.C, without.C, rtol=1e-12, atol=0)
