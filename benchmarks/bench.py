@@ -30,8 +30,10 @@ particles, figure, value).  Nothing is asserted.  The machine is shared: the
 1- and 2-worker runs are measured one after the other in the same run, so
 their ratio is the figure to compare; absolute seconds vary with the load.
 
---quick: sizes tiny,small and YADE tiny only (a couple of minutes); the
-default takes about 15-25 minutes on 2 cores (paper and 15,000 spheres).
+--quick: sizes tiny,small and YADE tiny only (a couple of minutes).  Measured:
+tiny, small, paper (from its kept state) and YADE tiny, small in about 5 min on
+a quiet 2-core machine; the 15,000-sphere size has no kept state yet and its
+coarse approach crosses the jamming transition at minutes per step (not timed).
 """
 from __future__ import annotations
 
