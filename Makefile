@@ -121,7 +121,7 @@ ensemble: | $(VENV_STAMP)
 	  --runs runs --reports reports
 
 # Speed figures (benchmarks/bench.py): BENCH=quick for tiny and small only (a few minutes);
-# the default adds paper and 15,000 spheres (pma) and YADE small (15-25 minutes on 2 cores).
+# the default adds paper (from benchmarks/states) and 10,000 spheres (pma) and YADE small.
 BENCH ?= default
 bench: | $(VENV_STAMP) $(YADE_STAMP)
 	OMP_NUM_THREADS=1 $(PYTHON) benchmarks/bench.py $(if $(filter quick,$(BENCH)),--quick) \

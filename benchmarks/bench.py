@@ -1,6 +1,6 @@
 """`make bench`: speed figures of both engines and of the parallel probes, by packing size.
 
-    .venv/bin/python benchmarks/bench.py [--sizes tiny,small,paper,15000] [--yade tiny,small]
+    .venv/bin/python benchmarks/bench.py [--sizes tiny,small,paper,10000] [--yade tiny,small]
         [--yade-runs paper10 [--yade-run-probes 4]] [--workers 1,2] [--csv runs/bench/bench.csv]
         [--quick]
 
@@ -32,8 +32,10 @@ their ratio is the figure to compare; absolute seconds vary with the load.
 
 --quick: sizes tiny,small and YADE tiny only (a couple of minutes).  Measured:
 tiny, small, paper (from its kept state) and YADE tiny, small in about 5 min on
-a quiet 2-core machine; the 15,000-sphere size has no kept state yet and its
-coarse approach crosses the jamming transition at minutes per step (not timed).
+a quiet 2-core machine.  The size above the paper is 10,000 spheres: gma.packing
+does not pack 15,000 at 0.58 (it stops with the largest overlap 1.94 R, a
+generator limit at that size); without a kept state a size's coarse approach
+crosses the jamming transition at minutes per step.
 """
 from __future__ import annotations
 
@@ -249,7 +251,7 @@ def growth(rows: list[dict]) -> list[dict]:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--sizes", default="tiny,small,paper,15000",
+    ap.add_argument("--sizes", default="tiny,small,paper,10000",
                     help="pma sizes: scene names or sphere counts (paper scene with N spheres)")
     ap.add_argument("--yade", default="tiny,small", help="YADE scenes ('' for none)")
     ap.add_argument("--yade-runs", default="",
