@@ -90,6 +90,8 @@ def relax_increment(system: System, x, scene):
     return system.relax(x, scene.pma.tolerance, scene.pma.max_iterations,
                         first_order_until=fou if fou > 0 else None,
                         first_order_iterations=scene.pma.first_order_iterations)
+
+
 # Energy noise of a converged relaxation relative to E0 (round-off and the
 # residual tolerance): the absolute floor of the rearrangement test.
 ENERGY_NOISE = 1e-10

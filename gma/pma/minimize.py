@@ -28,10 +28,10 @@ rough path of rearrangements, where a factorisation per step is wasted), and
 again for two decades of residual whenever damped Newton crawls (three steps
 in a row with alpha < 1/4, e.g. at the jamming transition), within a total
 of ``first_order_iterations`` L-BFGS iterations per call; Newton does the
-quadratic end game.  Once that budget is spent, ``max_crawl`` crawling steps
-in a row end the call (not converged): at the paper scale's jamming
-transition 500 such Newton steps cost 4 minutes and gained nothing.  Measured on the small scene: 10-30x faster than Newton
-alone.
+quadratic end game.  Measured on the small scene: 10-30x faster than Newton
+alone.  Once that budget is spent, ``max_crawl`` crawling steps in a row end
+the call (not converged): at the paper scale's jamming transition 500 such
+Newton steps cost 4 minutes and gained nothing.
 
 Newton step: H p = -g by a sparse Cholesky (gma.pma.linalg: CHOLMOD; a
 breakdown proves H is not positive definite; SuperLU with diagonal pivots
