@@ -58,9 +58,10 @@ from gma.probes import DEFAULT_ENERGY_NOISE, stiffness_from_probes
 INF_CONDITION = 1e300
 
 
-def _scheme(meta: dict) -> str | None:
+def _probe_setting(meta: dict, key: str, default=None):
+    """scene.probes.<key> of a record's meta.json (default when absent)."""
     sc = (meta or {}).get("scene") or {}
-    return (sc.get("probes") or {}).get("scheme")
+    return (sc.get("probes") or {}).get(key, default)
 
 
 def wall_stress_from_contacts(contacts) -> np.ndarray | None:
@@ -82,11 +83,6 @@ def wall_stress_from_contacts(contacts) -> np.ndarray | None:
     points = x + np.asarray(contacts["branch"], float)[wall]
     on_wall = np.asarray(contacts["fn"], float)[wall, None] * np.asarray(contacts["normal"], float)[wall]
     return geometry.wall_stress(on_wall, points, float(contacts["volume"]))
-
-
-def _shear_mode(meta: dict) -> str:
-    sc = (meta or {}).get("scene") or {}
-    return (sc.get("probes") or {}).get("shear_mode", "tilt")
 
 
 def _probe_point(rows: pd.DataFrame, step_row, scheme, energy_noise, contacts=None,
@@ -192,8 +188,9 @@ def fit_record(record, energy_noise: float = DEFAULT_ENERGY_NOISE) -> pd.DataFra
     """
     steps = record.steps
     probes = record.probes
-    scheme = _scheme(getattr(record, "meta", {}))
-    shear_mode = _shear_mode(getattr(record, "meta", {}))
+    meta = getattr(record, "meta", {})
+    scheme = _probe_setting(meta, "scheme")
+    shear_mode = _probe_setting(meta, "shear_mode", "tilt")
     contact_steps = set()
     if hasattr(record, "contact_steps"):
         contact_steps = set(int(s) for s in record.contact_steps())
