@@ -1,7 +1,8 @@
 """`make bench`: speed figures of both engines and of the parallel probes, by packing size.
 
     .venv/bin/python benchmarks/bench.py [--sizes tiny,small,paper,10000] [--yade tiny,small]
-        [--yade-runs paper10 [--yade-run-probes 4]] [--workers 1,2] [--csv runs/bench/bench.csv]
+        [--yade-runs paper10 [--yade-run-probes 4] [--yade-run-dem-steps 1000]]
+        [--workers 1,2] [--csv runs/bench/bench.csv]
         [--quick]
 
 In-house engine (gma.pma), for each size (a scene name, or a sphere count: the
@@ -21,7 +22,9 @@ local pool of each --workers count (seconds per probe point, speed-up).  For
 each --yade-runs scene the same pool figures on the first finished probe point
 of the existing run runs/<scene>/yade (its serial figure is the run's own
 probe_seconds; its steps/s the run's), so the paper scale needs no extra
-compaction.
+compaction; with --yade-run-dem-steps M, fixed work instead (--yade-run-probes
+relaxations of exactly M DEM steps from the run's newest checkpoint, serial
+and on the pool), for a run whose probe point is not finished yet.
 
 Growth with N: for each figure, the exponent a of figure ~ N^a fitted (least
 squares in log-log) over the sizes measured, printed and written as rows with
@@ -194,6 +197,41 @@ def bench_yade(name: str, workers: list[int], log, work: Path) -> list[dict]:
              "value": v} for k, v in out.items()]
 
 
+def bench_yade_run_fixed(name: str, workers: list[int], log, probes: int, dem_steps: int,
+                         step: int | None = None) -> list[dict]:
+    """Fixed work: ``probes`` probe relaxations of exactly ``dem_steps`` DEM steps each from a
+    checkpoint of runs/<name>/yade (step ``step``, default the newest), on 1..n workers: the
+    pool's speed-up on the paper scale without waiting for a relaxation to converge."""
+    run = REPO / "runs" / name / "yade"
+    sc_path = REPO / "scenes" / f"{name}.toml"
+    sc = scene_mod.load(sc_path)
+    cks = sorted((run / "state").glob("step_*.yade.gz"))
+    if step is not None:
+        cks = [c for c in cks if c.name == f"step_{step:04d}.yade.gz"]
+    if not cks:
+        raise SystemExit(f"bench: no checkpoint {'of step %d ' % step if step is not None else ''}"
+                         f"in {run}/state; run `make compact SCENE={name} ENGINE=yade` first")
+    ck = cks[-1]
+    k = int(ck.name[5:9])
+    names = [p for p, _ in PROBE_SETS[sc.probes.set]]
+    tasks = parallel.yade_probe_tasks(sc_path, ck, k, names, sc.probes.scheme,
+                                      overrides={"tolerance": 1e-14, "max_steps": dem_steps,
+                                                 "check_every": min(200, dem_steps)})[:probes]
+    out = {}
+    t = time.perf_counter()
+    for task in tasks:
+        parallel.yade_probe_task(task)
+    out["probe_point_s_serial"] = time.perf_counter() - t
+    out["seconds_per_probe"] = out["probe_point_s_serial"] / len(tasks)
+    out["dem_steps_per_s"] = dem_steps * len(tasks) / out["probe_point_s_serial"]
+    _yade_pool_figures(tasks, workers, out)
+    n = sc.particles.count
+    log(f"yade {name} ({n} spheres, checkpoint of step {k}, {len(tasks)} probes of {dem_steps} "
+        f"DEM steps each): " + ", ".join(f"{key} = {v:.4g}" for key, v in out.items()))
+    return [{"engine": "yade", "scene": f"{name}-fixed{dem_steps}", "particles": n,
+             "probes": len(tasks), "figure": key, "value": v} for key, v in out.items()]
+
+
 def bench_yade_run(name: str, workers: list[int], log, probes: int = 0) -> list[dict]:
     """The parallel YADE probes on a finished probe point of an existing run (runs/<name>/yade):
     where a shortened compaction costs too much (the paper scene), the run's own first probe
@@ -208,7 +246,8 @@ def bench_yade_run(name: str, workers: list[int], log, probes: int = 0) -> list[
             done = [r for r in csv.DictReader(fh) if r["probe_point"] in ("1", "True")]
     if not done:
         raise SystemExit(f"bench: {run} has no finished probe point yet; run `make compact "
-                         f"SCENE={name} ENGINE=yade` (it resumes) until one is recorded")
+                         f"SCENE={name} ENGINE=yade` (it resumes) until one is recorded, or "
+                         f"time fixed work from its newest checkpoint: --yade-run-dem-steps N")
     row = done[0]
     k = int(row["step"])
     ck = run / "state" / f"step_{k:04d}.yade.gz"
@@ -259,6 +298,11 @@ def main(argv=None) -> int:
                          "(runs/<scene>/yade), e.g. paper10")
     ap.add_argument("--yade-run-probes", type=int, default=0,
                     help="with --yade-runs: time only this many probes (0: the whole set)")
+    ap.add_argument("--yade-run-dem-steps", type=int, default=0,
+                    help="with --yade-runs: time fixed work instead, --yade-run-probes (default "
+                         "2) relaxations of exactly this many DEM steps from the run's newest "
+                         "checkpoint (or --yade-run-step's)")
+    ap.add_argument("--yade-run-step", type=int, default=None)
     ap.add_argument("--states", default=str(REPO / "benchmarks" / "states"),
                     help="folder of kept converged states <scene>_eps<E>.npz for the pma sizes "
                          "('' : always compact)")
@@ -285,7 +329,11 @@ def main(argv=None) -> int:
         rows += bench_yade(name, workers, log, work)
         write_csv(args.csv, rows + growth(rows))
     for name in [s for s in args.yade_runs.split(",") if s]:
-        rows += bench_yade_run(name, workers, log, args.yade_run_probes)
+        if args.yade_run_dem_steps:
+            rows += bench_yade_run_fixed(name, workers, log, args.yade_run_probes or 2,
+                                         args.yade_run_dem_steps, args.yade_run_step)
+        else:
+            rows += bench_yade_run(name, workers, log, args.yade_run_probes)
         write_csv(args.csv, rows + growth(rows))
     g = growth(rows)
     write_csv(args.csv, rows + g)

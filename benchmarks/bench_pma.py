@@ -6,7 +6,8 @@
 For each scene: the packing (runs/<scene>/packing.npz if present, else built
 with gma.packing.packing_for_scene), compaction to eps33 = --eps with the
 driver's relaxation (Newton iterations and seconds per increment), then at
-that state: kernel evaluations per second (energy + gradient), Hessian
+that state: kernel evaluations per second (energy + gradient; the compiled
+kernel and the numpy one on the same configuration), Hessian
 assembly and the factorisation times of both backends (SuperLU and CHOLMOD, the
 same matrix one after the other), one Hessian tangent, and the relaxation of
 each probe of the scene's set at +h (seconds per probe).  ``--load-state``
@@ -18,6 +19,8 @@ jamming transition, which a coarse approach crosses only slowly), e.g.
 
 (that file: step 18 of a pma run of the paper scene with pma.probes = 'hessian',
 first_order_iterations = 5000, max_iterations = 60; converged, residual 3.8e-11).
+``--first-order lbfgs,scipy-lbfgsb`` repeats each scene with either first-order
+method, from the same state (its increments side by side).
 ``--full`` also runs the whole study (python -m gma.pma compact) into a
 temporary directory and reports its wall time.
 """
@@ -67,8 +70,11 @@ def load_positions(path: str) -> np.ndarray:
 
 
 def bench(name: str, eps_target: float, increment: float | None, full: bool,
-          then: int = 0, save_state: str | None = None, load_state: str | None = None) -> dict:
+          then: int = 0, save_state: str | None = None, load_state: str | None = None,
+          first_order: str | None = None) -> dict:
     sc = scene_mod.load(REPO / "scenes" / f"{name}.toml")
+    if first_order:
+        sc = sc.with_changes(pma={"first_order": first_order})
     pk, t_pack = packing(sc)
     law = kernel.Law.from_scene(sc)
     inc = increment or sc.loading.increment
@@ -113,6 +119,13 @@ def bench(name: str, eps_target: float, increment: float | None, full: bool,
     for k in range(n_eval):
         s.fun(xf + (k + 1) * 1e-15 * s.radius)
     evals = n_eval / (time.perf_counter() - t)
+    # the numpy reference kernel on the same configuration, right after
+    s_np = System(pk.radii, law, s.wall_points, s.wall_normals, s.centre, backend="numpy")
+    s_np.fun(xf)
+    t = time.perf_counter()
+    for k in range(n_eval):
+        s_np.fun(xf + (k + 1) * 1e-15 * s.radius)
+    evals_np = n_eval / (time.perf_counter() - t)
     net = ~kernel.rattlers(cc)          # the load-bearing network (as the tangent)
     ppm, pwm = kernel.network_masks(cc, ~net)
     t = time.perf_counter()
@@ -149,7 +162,8 @@ def bench(name: str, eps_target: float, increment: float | None, full: bool,
         "scene": name, "particles": len(pk.radii), "packing_s": t_pack, "eps33": path[-1],
         "increments": len(path) - 1, "contacts_pp": cc.n_pp, "contacts_pw": cc.n_pw,
         "dofs": xf.size, "hessian_nnz": H.nnz,
-        "kernel_evals_per_s": evals, "hessian_assembly_s": t_hess, "lu_factor_s": t_lu,
+        "first_order": sc.pma.first_order, "kernel": s.backend,
+        "kernel_evals_per_s": evals, "kernel_evals_per_s_numpy": evals_np, "hessian_assembly_s": t_hess, "lu_factor_s": t_lu,
         "lu_nnz": f_lu.nnz() if f_lu is not None else -1,
         "cholmod_factor_s": t_ch, "cholmod_nnz": f_ch.nnz() if f_ch is not None else -1,
         "newton_it_per_increment": _mean(its), "lbfgs_evals_per_increment": _mean(fo),
@@ -183,13 +197,18 @@ def main(argv=None) -> int:
                     help="start from these positions at --eps (.npy, or a pma run's "
                          "state/step_NNNN.npz; SCENE is replaced) instead of compacting to it")
     ap.add_argument("--full", action="store_true", help="also time the whole study")
+    ap.add_argument("--first-order", default=None,
+                    help="comma-separated pma.first_order methods to run side by side from the "
+                         "same state (lbfgs,scipy-lbfgsb); default: the scene's")
     args = ap.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     rows = []
-    for name in args.scenes.split(","):
+    methods = args.first_order.split(",") if args.first_order else [None]
+    for name, method in ((n, m) for n in args.scenes.split(",") for m in methods):
         r = bench(name, args.eps, args.increment, args.full, args.then,
                   args.save_state.replace("SCENE", name) if args.save_state else None,
-                  args.load_state.replace("SCENE", name) if args.load_state else None)
+                  args.load_state.replace("SCENE", name) if args.load_state else None,
+                  method)
         rows.append(r)
         print(f"{name}: " + ", ".join(f"{k} = {v:.4g}" if isinstance(v, float) else f"{k} = {v}"
                                       for k, v in r.items()), flush=True)

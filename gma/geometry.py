@@ -141,4 +141,4 @@ def residual(net_forces: np.ndarray, n_h: float, radius: float, contact_forces=N
     f = np.asarray(net_forces, dtype=float).reshape(-1, 3)
     if len(f) == 0:
         return 0.0
-    return float(np.sqrt((f * f).sum(axis=1)).max() / force_scale(n_h, radius, contact_forces))
+    return float(np.sqrt(np.max(np.einsum("ij,ij->i", f, f))) / force_scale(n_h, radius, contact_forces))

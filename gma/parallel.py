@@ -370,13 +370,16 @@ def from_env(workers=None, scheduler=None, kind=None, **kw) -> Executor:
 # YADE probe tasks (standard library only: this runs inside YADE's python too)
 
 def yade_probe_tasks(scene_path, checkpoint, step: int, names, scheme: str, threads: int = 1,
-                     yade: str = "yade") -> list[dict]:
-    """One task per (perturbation, sign) of a probe point, in the record's row order."""
+                     yade: str = "yade", overrides: dict | None = None) -> list[dict]:
+    """One task per (perturbation, sign) of a probe point, in the record's row order.
+    ``overrides``: [yade] settings for probe.py's --yade key=value (e.g. a fixed number of
+    DEM steps for timing: {'tolerance': 1e-12, 'max_steps': 1000})."""
     signs = (1, -1) if scheme == "central" else (1,)
+    extra = [f"{k}={v}" for k, v in (overrides or {}).items()]
     return [{"key": f"yade-step{step:04d}-{n}{s:+d}", "engine": "yade", "_subprocess": True,
              "scene": os.path.abspath(os.fspath(scene_path)),
              "state": os.path.abspath(os.fspath(checkpoint)), "step": int(step), "probe": n,
-             "sign": int(s), "threads": int(threads), "yade": yade}
+             "sign": int(s), "threads": int(threads), "yade": yade, "overrides": extra}
             for n in names for s in signs]
 
 
@@ -392,6 +395,8 @@ def yade_probe_task(task: dict) -> dict:
                str(REPO / "yade_scripts" / "probe.py"), "--scene", task["scene"],
                "--state", task["state"], "--probes", task["probe"], "--sign", str(task["sign"]),
                "--out", out, "--quiet"]
+        for kv in task.get("overrides", ()):
+            cmd += ["--yade", kv]
         env = dict(os.environ, **WORKER_ENV)
         env.pop("GMA_YADE_REEXEC", None)
         log = open(os.path.join(tmp, "log"), "w+")

@@ -220,6 +220,12 @@ SCHEMA: dict[str, dict[str, Field]] = {
                                         "max_iterations is recorded as not converged (at the jamming "
                                         "transition, where nothing converges fast, this bounds the "
                                         "cost of a step).", _positive_int),
+        "first_order": Field(str, "lbfgs",
+                             "First-order method of those phases: 'lbfgs' (gma.pma.minimize's own "
+                             "L-BFGS) or 'scipy-lbfgsb' (scipy's L-BFGS-B, 3-5x dearer per "
+                             "iteration at the paper scale).  Each finds a minimum; after a "
+                             "rearranging increment not always the same one.",
+                             _one_of(("lbfgs", "scipy-lbfgsb"))),
         "probes": Field(str, "both",
                         "'hessian': exact tangent only; 'relax': nonlinear probe relaxations like "
                         "YADE; 'both'.", _one_of(("hessian", "relax", "both"))),

@@ -186,6 +186,15 @@ def test_yade_serial_and_local_pool_same_record(tmp_path, tiny_packing):
     assert (kill / "yade-step0010-22+1.killed").exists()
     assert "as local tasks" in out_b
     _same_record(tmp_path / "serial", tmp_path / "local")
+    # fixed work from a checkpoint (make bench's paper-scale pool timing): the [yade]
+    # overrides reach probe.py, which then stops at exactly that many DEM steps
+    ck = tmp_path / "serial" / "state" / "step_0010.yade.gz"
+    task = parallel.yade_probe_tasks(scene, ck, 10, ["11"], "one-sided",
+                                     overrides={"tolerance": 1e-14, "max_steps": 40,
+                                                "check_every": 20})[0]
+    row = parallel.yade_probe_task(task)
+    assert row["flag"] == "not_converged"
+    assert 40 <= row["iterations"] <= 43        # the steps plus its measure steps
 
 
 @pytest.mark.yade

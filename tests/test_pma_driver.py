@@ -91,7 +91,10 @@ def test_record_is_complete_and_consistent(tiny_run, tiny_scene):
     meta = json.loads((out / "meta.json").read_text())
     assert meta["engine"] == "pma"
     assert meta["effects"] == ["hertz_normal_contact", "rigid_frictionless_walls"]
-    assert meta["engines_used"] == list(driver.ENGINES_USED)
+    assert meta["engines_used"] == ["hertz_sphere_sphere", "hertz_sphere_wall_plane",
+                                    "energy_gradient_compiled",
+                                    "newton_sparse_cholesky_linesearch", "first_order_lbfgs",
+                                    "hessian_tangent"]
     assert meta["timings"]["total_s"] > 0
     tan = driver.read_tangent(out / "tangent.csv")
     assert [int(t["step"]) for t in tan] == probe_steps

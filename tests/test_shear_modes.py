@@ -92,7 +92,12 @@ def test_normal_components_identical_in_both_modes(tiny_records, tiny_scene):
 def test_slide_measures_almost_no_shear_stiffness(tiny_records, tiny_scene):
     tilt, slide = tiny_records
     a, b = _measured(tilt), _measured(slide)
-    jammed = a.index[a["C44"] > 0]
+    # points whose shear probes rearranged the packing are left out: there tilting does not
+    # meet resistance (tiny at eps33 = 0.25 on the path of the own L-BFGS: the exact Hessian
+    # C66 is itself -1.0e7 Pa against C44 = 8.4e7 Pa, a stable state next to a shear
+    # instability; the fit flags it)
+    stable = ~a["flags"].fillna("").str.contains("rearranged")
+    jammed = a.index[(a["C44"] > 0) & stable]
     assert len(jammed) >= 2
     for k in jammed:
         ref = float(a.loc[k, "C44"])

@@ -67,7 +67,15 @@ from gma.progress import format_duration
 ENGINE = "pma"
 ENGINE_VERSION = "gma.pma 1"
 EFFECTS = ("hertz_normal_contact", "rigid_frictionless_walls")
-ENGINES_USED = kernel.ENGINE_NAMES + minimize.ENGINE_NAMES + ("hessian_tangent",)
+
+
+def engines_used(scene, backend: str | None = None) -> tuple[str, ...]:
+    """meta.json's engines_used: the kernel's laws, its energy-gradient backend (System's
+    default unless given), the minimiser's methods (the scene's first-order one) and the
+    tangent."""
+    backend = backend or System.default_backend()
+    return (kernel.ENGINE_NAMES + (f"energy_gradient_{backend}",)
+            + minimize.ENGINE_NAMES + (f"first_order_{scene.pma.first_order}", "hessian_tangent"))
 # Largest overlap (fraction of R) before the run is declared diverged (module docstring).
 MAX_OVERLAP = 0.75
 # A probe's second-order energy change q off the Hessian prediction by more than
@@ -88,8 +96,13 @@ def relax_increment(system: System, x, scene):
     """Relax a compaction increment (or an unjammed probe) with the scene's pma budget."""
     fou = scene.pma.first_order_until
     return system.relax(x, scene.pma.tolerance, scene.pma.max_iterations,
-                        first_order_until=fou if fou > 0 else None,
-                        first_order_iterations=scene.pma.first_order_iterations)
+                        first_order_until=fou if fou > 0 else None, **first_order_options(scene))
+
+
+def first_order_options(scene) -> dict:
+    """The scene's first-order budget and method, as minimize() takes them."""
+    return {"first_order_iterations": scene.pma.first_order_iterations,
+            "first_order": scene.pma.first_order}
 
 
 # Energy noise of a converged relaxation relative to E0 (round-off and the
@@ -272,8 +285,7 @@ def _relax_one(system, A, c, x_eq, keys0, step, scene, name, unit, sign, factor,
     pts, nrm = geometry.walls(A2, c2)
     system.set_walls(pts, nrm, c2)
     r = system.relax(x2, scene.pma.tolerance, scene.pma.max_iterations, factor=factor,
-                     first_order_until=first_order_until,
-                     first_order_iterations=scene.pma.first_order_iterations)
+                     first_order_until=first_order_until, **first_order_options(scene))
     xr = r.x.reshape(-1, 3)
     check_state(system, xr, f"step {step}, probe {name} {sign:+d}")
     cc = system.contacts(xr)
@@ -313,7 +325,8 @@ def probe_task(task: dict) -> dict:
         law = kernel.Law.from_scene(sc)
         pts, nrm = geometry.walls(task["A"], task["c"])
         system = System(task["radii"], law, pts, nrm, task["c"])
-        r0 = system.relax(x_eq, sc.pma.tolerance, sc.pma.max_iterations)
+        r0 = system.relax(x_eq, sc.pma.tolerance, sc.pma.max_iterations,
+                          **first_order_options(sc))
         keys0 = contact_keys(system.contacts(x_eq))
         cached = (ident, sc, system, r0.factor, keys0)
         _TASK_CACHE["point"] = cached
@@ -432,7 +445,7 @@ def compact(scene, packing_path, out_dir, resume: bool = True, verbose: bool = F
         return out
     writer = record.RecordWriter(out, ENGINE, scene=scene, resume=resume,
                                  engine_version=ENGINE_VERSION, effects=EFFECTS,
-                                 engines_used=ENGINES_USED)
+                                 engines_used=engines_used(scene))
     law = kernel.Law.from_scene(scene)
     path = scene.compaction_steps()
     probe_steps = scene.probe_steps()

@@ -22,7 +22,9 @@ Knows no physics: it takes callables.
   (for contacts: the Gauss-Newton part, without the negative prestress
   terms) used where the Hessian is indefinite.
 
-Phases.  With ``first_order_until`` set, scipy's L-BFGS-B runs first until the
+Phases.  With ``first_order_until`` set, L-BFGS (``first_order``: 'lbfgs', our
+own two-loop recursion, or 'scipy-lbfgsb', scipy's L-BFGS-B, whose bound
+handling costs several times more per iteration) runs first until the
 residual is below it (after a load increment the packing travels a long,
 rough path of rearrangements, where a factorisation per step is wasted), and
 again for two decades of residual whenever damped Newton crawls (three steps
@@ -52,12 +54,13 @@ relaxation) while the residual drops by ``reuse_rate`` per step (modified
 Newton); otherwise it is refactorised.
 
 After ``max_failures`` failed Newton steps in a row, ``fallback_iterations``
-of L-BFGS-B run before Newton resumes.  The result reports ``converged``, the
+of L-BFGS run before Newton resumes.  The result reports ``converged``, the
 residual, the iterations (Newton steps plus one per L-BFGS burst), the
 L-BFGS evaluations (``fallback_iterations``), factorisations and backtracks.
 """
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, field
 
@@ -66,7 +69,7 @@ import scipy.sparse as sp
 
 from gma.pma import linalg
 
-ENGINE_NAMES = ("newton_sparse_cholesky_linesearch", "lbfgs_fallback")
+ENGINE_NAMES = ("newton_sparse_cholesky_linesearch",)
 
 
 @dataclass
@@ -174,7 +177,11 @@ def _cap(p, max_step, block):
     """Largest alpha <= 1 keeping every block's displacement below max_step."""
     if max_step is None or len(p) == 0:
         return 1.0
-    m = float(np.sqrt(np.max(np.sum(p.reshape(-1, block) ** 2, axis=1))))
+    # no block can be longer than sqrt(block) times the largest component
+    if float(np.max(np.abs(p))) * np.sqrt(block) <= max_step:
+        return 1.0
+    q = p.reshape(-1, block)
+    m = float(np.sqrt(np.max(np.einsum("ij,ij->i", q, q))))
     return 1.0 if m <= max_step else max_step / m
 
 
@@ -183,8 +190,12 @@ def minimize(fun, hess, x0, residual, tol: float, max_iterations: int = 500, spl
              reuse_rate: float = 0.1, max_failures: int = 3, fallback_iterations: int = 200,
              hess_psd=None, retry_true: int = 2, first_order_until=None,
              first_order_iterations: int = 20000, x_scale=None, extrapolate: bool = True, max_extrapolation: float = 3.0,
-             max_crawl: int = 20, callback=None) -> MinimizeResult:
+             max_crawl: int = 20, first_order: str = "lbfgs", lbfgs_memory: int = 10,
+             callback=None) -> MinimizeResult:
     """Minimise fun from x0 until residual(x, g) <= tol (see the module docstring)."""
+    if first_order not in FIRST_ORDER:
+        raise ValueError(f"minimize: first_order {first_order!r} is not one of {list(FIRST_ORDER)}")
+    burst = functools.partial(FIRST_ORDER[first_order], memory=lbfgs_memory, block=block)
     t0 = time.perf_counter()
     x = np.array(x0, dtype=float, copy=True)
     E, g = fun(x)
@@ -196,7 +207,7 @@ def minimize(fun, hess, x0, residual, tol: float, max_iterations: int = 500, spl
     if first_order_until is not None and res.residual > max(first_order_until, tol):
         # far from the minimum (rearrangements after a load increment): cheap
         # L-BFGS iterations first, Newton for the quadratic end game
-        _fallback(fun, residual, res, tol, first_order_iterations, x_ref=x,
+        burst(fun, residual, res, tol, first_order_iterations, x_ref=x,
                   stop=max(first_order_until, tol), x_scale=x_scale)
         x, E, g = res.x, res.energy, res.grad
     budget = first_order_iterations - res.fallback_iterations  # L-BFGS evaluations left
@@ -283,7 +294,7 @@ def minimize(fun, hess, x0, residual, tol: float, max_iterations: int = 500, spl
                 mu = max(mu * 10.0, 1e-6)
             failures += 1
             if failures >= max_failures:
-                _fallback(fun, residual, res, tol, fallback_iterations, x_ref=x,
+                burst(fun, residual, res, tol, fallback_iterations, x_ref=x,
                           stop=first_order_until, x_scale=x_scale)
                 x, E, g = res.x, res.energy, res.grad
                 failures = 0
@@ -329,7 +340,7 @@ def minimize(fun, hess, x0, residual, tol: float, max_iterations: int = 500, spl
         if first_order_until is not None and short >= 3 and res.residual > tol and budget > 0:
             short = 0
             used = res.fallback_iterations
-            _fallback(fun, residual, res, tol, budget, x_ref=x,
+            burst(fun, residual, res, tol, budget, x_ref=x,
                       stop=max(tol, 1e-2 * res.residual), x_scale=x_scale)
             budget -= res.fallback_iterations - used
             x, E, g = res.x, res.energy, res.grad
@@ -344,10 +355,10 @@ def minimize(fun, hess, x0, residual, tol: float, max_iterations: int = 500, spl
     return res
 
 
-def _fallback(fun, residual, res: MinimizeResult, tol, iterations, x_ref, stop=None,
-              x_scale=None):
-    """A burst of L-BFGS-B from res.x (in place on res), at most ``iterations``
-    iterations, stopped early once the residual is below ``stop`` (default tol)."""
+def _scipy_lbfgsb_burst(fun, residual, res: MinimizeResult, tol, iterations, x_ref, stop=None,
+                       x_scale=None, memory: int = 10, block: int = 3):
+    """A burst of scipy's L-BFGS-B from res.x (in place on res), at most ``iterations``
+    evaluations, stopped early once the residual is below ``stop`` (default tol)."""
     from scipy.optimize import minimize as sp_minimize
 
     stop = tol if stop is None else stop
@@ -374,9 +385,114 @@ def _fallback(fun, residual, res: MinimizeResult, tol, iterations, x_ref, stop=N
             raise StopIteration
 
     sp_minimize(f, np.zeros_like(x0), jac=True, method="L-BFGS-B", callback=cb,
-                options={"maxiter": iterations, "ftol": 0.0, "gtol": 0.0, "maxcor": 20})
+                # scipy checks maxfun between iterations: it may finish a line search past it
+                options={"maxiter": iterations, "maxfun": iterations, "ftol": 0.0,
+                         "gtol": 0.0, "maxcor": memory})
     res.x, res.energy, res.grad = best["x"], best["E"], best["g"]
     res.residual = residual(res.x, res.grad)
     res.evaluations += count[0]
     res.fallback_iterations += count[0]
     res.iterations += 1
+
+
+def _lbfgs_burst(fun, residual, res: MinimizeResult, tol, iterations, x_ref, stop=None,
+                 x_scale=None, memory: int = 10, block: int = 3):
+    """A burst of L-BFGS from res.x (in place on res), at most ``iterations``
+    evaluations, stopped once the residual is below ``stop`` (default tol).
+
+    Unconstrained L-BFGS (two-loop recursion, ``memory`` pairs, the first
+    step scaled to 1e-3 x_scale, every step capped to a quarter x_scale per
+    block, backtracking Armijo on the energy; at the energy's resolution a
+    step that lowers the residual is taken).  scipy's L-BFGS-B spends about
+    0.1 ms per correction pair per iteration at 22,000 dofs in its bound
+    handling, several times the compiled energy and gradient; this costs a
+    few dot products per pair.
+    """
+    stop = tol if stop is None else stop
+    scale = float(x_scale) if x_scale else (float(np.max(np.abs(x_ref))) or 1.0)
+    x, E, g = res.x.copy(), res.energy, res.grad.copy()
+    r = res.residual
+    n = len(x)
+    S = np.zeros((memory, n))        # ring buffers of the correction pairs
+    Y = np.zeros((memory, n))
+    rho = np.zeros(memory)
+    pairs = 0                        # pairs stored (<= memory); the newest at (head - 1) % memory
+    head = 0
+    count = 0
+    while count < iterations and r > stop:
+        if pairs:
+            order = (head - 1 - np.arange(pairs)) % memory    # newest first
+            d = _two_loop(g, S, Y, rho, order)
+        else:
+            gmax = float(np.max(np.abs(g))) or 1.0
+            d = -g * (1e-3 * scale / gmax)
+        slope = float(g @ d)
+        if not (np.isfinite(slope) and slope < 0):
+            pairs = 0
+            gmax = float(np.max(np.abs(g))) or 1.0
+            d = -g * (1e-3 * scale / gmax)
+            slope = float(g @ d)
+        alpha = _cap(d, 0.25 * scale, block)
+        accepted = False
+        while alpha > 1e-10 and count < iterations:
+            xn = x + alpha * d
+            En, gn = fun(xn)
+            count += 1
+            if np.isfinite(En):
+                if En <= E + 1e-4 * alpha * slope:
+                    accepted = True
+                    break
+                if En - E <= 1e-13 * abs(E):
+                    rn = residual(xn, gn)
+                    if rn < r:
+                        accepted = True
+                        break
+            alpha *= 0.5
+        if not accepted:
+            if not pairs:
+                break
+            pairs = 0          # a stale curvature model: restart from steepest descent
+            continue
+        s_new = xn - x
+        y_new = gn - g
+        sy = float(s_new @ y_new)
+        if sy > 1e-12 * float(np.sqrt((s_new @ s_new) * (y_new @ y_new))):
+            S[head] = s_new
+            Y[head] = y_new
+            rho[head] = 1.0 / sy
+            head = (head + 1) % memory
+            pairs = min(pairs + 1, memory)
+        x, E, g = xn, En, gn
+        r = residual(x, g)
+    res.x, res.energy, res.grad, res.residual = x, E, g, r
+    res.evaluations += count
+    res.fallback_iterations += count
+    res.iterations += 1
+
+
+def _two_loop_py(g, S, Y, rho, order):
+    """L-BFGS direction -H g by the two-loop recursion over the pairs ``order`` (newest first),
+    H0 = (s.y / y.y of the newest pair) I."""
+    q = g.copy()
+    a = np.empty(len(order))
+    for t, k in enumerate(order):
+        a[t] = rho[k] * (S[k] @ q)
+        q -= a[t] * Y[k]
+    k0 = order[0]
+    q *= (S[k0] @ Y[k0]) / (Y[k0] @ Y[k0])
+    for t in range(len(order) - 1, -1, -1):
+        k = order[t]
+        b = rho[k] * (Y[k] @ q)
+        q += (a[t] - b) * S[k]
+    return -q
+
+
+try:   # compiled where numba is installed (a pinned dependency): a tenth of the numpy loop's cost
+    import numba as _numba
+    _two_loop = _numba.njit(cache=True, nogil=True)(_two_loop_py)
+except ImportError:  # pragma: no cover
+    _two_loop = _two_loop_py
+
+
+# The first-order methods minimize(first_order=...) takes.
+FIRST_ORDER = {"lbfgs": _lbfgs_burst, "scipy-lbfgsb": _scipy_lbfgsb_burst}

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from gma import geometry
-from gma.pma import kernel
+from gma.pma import compiled, kernel
 from gma.pma.minimize import Factor, factorize, minimize
 
 # Voigt weights: e_k are tensor components, so d2E/de_k de_l = w_k w_l C_kl V
@@ -56,11 +56,28 @@ class System:
 
     radii (N,) m; law kernel.Law; wall_points, wall_normals (6, 3); centre (3,)
     m, the point the affine maps are taken about.  ``skin`` (m) of the
-    neighbour list, 0.4 R by default; ``force_ref`` = (n_H, R) of the residual
-    measure (gma.geometry.residual).
+    neighbour list, 0.4 R by default.  ``backend``: 'compiled' (gma.pma.compiled,
+    the default where numba is installed) or 'numpy' (gma.pma.kernel) for the
+    energy and gradient the minimiser calls; the Hessian, the tangent and the
+    measurements always use gma.pma.kernel.
     """
 
-    def __init__(self, radii, law: kernel.Law, wall_points, wall_normals, centre, skin=None):
+    BACKENDS = ("compiled", "numpy")
+
+    @staticmethod
+    def default_backend() -> str:
+        return "compiled" if compiled.AVAILABLE else "numpy"
+
+    def __init__(self, radii, law: kernel.Law, wall_points, wall_normals, centre, skin=None,
+                 backend: str | None = None):
+        if backend is None:
+            backend = self.default_backend()
+        if backend not in self.BACKENDS:
+            raise ValueError(f"System: backend {backend!r} is not one of {list(self.BACKENDS)}")
+        if backend == "compiled" and not compiled.AVAILABLE:
+            raise ValueError("System: backend 'compiled' needs numba; install it or pass "
+                             "backend='numpy'")
+        self.backend = backend
         self.radii = np.asarray(radii, dtype=float)
         self.n = len(self.radii)
         self.law = law
@@ -75,6 +92,7 @@ class System:
         self.wall_normals = np.asarray(wall_normals, dtype=float)
         self.centre = np.asarray(centre, dtype=float)
         self._cache_x = None
+        self._fast_x = None
 
     # --- contacts, cached on the last position vector ---
 
@@ -99,10 +117,20 @@ class System:
     # --- the minimiser's callables (flat vectors) ---
 
     def fun(self, xf):
-        c = self.contacts(xf)
         self.evaluations += 1
-        epp, epw = kernel.energies(c, self.law)
-        return epp + epw, kernel.gradient(c, self.law).ravel()
+        if self.backend == "numpy":
+            c = self.contacts(xf)
+            epp, epw = kernel.energies(c, self.law)
+            return epp + epw, kernel.gradient(c, self.law).ravel()
+        x = np.asarray(xf, dtype=float).reshape(self.n, 3)
+        self.nlist.get(x, self.radii)
+        epp, epw, g, f_sum, count = compiled.energy_gradient(
+            x, self.radii, self.nlist.i0, self.nlist.j0, self.wall_points, self.wall_normals,
+            self.law.n_pp, self.law.n_pw)
+        # what residual() needs of this configuration, without a contact search
+        self._fast_x = x.copy()
+        self._fast_mean_force = f_sum / count if count else None
+        return epp + epw, g.ravel()
 
     def hess(self, xf, dofs):
         c = self.contacts(xf)
@@ -130,9 +158,14 @@ class System:
         return np.concatenate([f, fw])
 
     def residual(self, xf, g) -> float:
+        g = np.asarray(g).reshape(-1, 3)
+        if self._fast_x is not None and np.array_equal(
+                np.asarray(xf).reshape(self.n, 3), self._fast_x):
+            mean = self._fast_mean_force
+            return geometry.residual(g, self.law.n_pp, self.radius,
+                                     None if mean is None else np.array([mean]))
         c = self.contacts(xf)
-        return geometry.residual(np.asarray(g).reshape(-1, 3), self.law.n_pp, self.radius,
-                                 self.contact_force_list(c))
+        return geometry.residual(g, self.law.n_pp, self.radius, self.contact_force_list(c))
 
     def relax(self, x0, tol: float, max_iterations: int = 500, factor=None, **kw):
         """Minimise the energy from positions x0 (N, 3): a MinimizeResult (x flat)."""

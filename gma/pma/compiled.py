@@ -1,0 +1,97 @@
+"""Compiled (numba) energy and gradient: the minimiser's hot path.
+
+``energy_gradient(x, radii, i0, j0, wall_points, wall_normals, n_pp, n_pw)``
+returns (E_pp, E_pw, dE/dx (N, 3), the sum of the contact force magnitudes,
+the number of contacts) for the same energy as gma.pma.kernel
+(Hertz sphere-sphere over the candidate pairs i0 < j0 and sphere-plane walls,
+positive overlaps only), in one pass over the pairs instead of kernel's
+find_contacts + gradient (a dozen numpy passes and temporaries).
+
+Why compiled: at the paper scale one numpy evaluation costs 2.2 ms and an
+L-BFGS relaxation of a jammed 0.5 % increment takes 1,000-7,000 of them
+(benchmarks/bench_pma.py prints both kernels side by side).  The numpy kernel
+stays the reference (tests/test_pma_compiled.py checks this one against it)
+and is what the Hessian, the tangent and the measurements use.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+try:
+    import numba
+except ImportError:  # pragma: no cover - numba is a pinned dependency
+    numba = None
+
+AVAILABLE = numba is not None
+
+
+def _energy_gradient(x, radii, i0, j0, wall_points, wall_normals, n_pp, n_pw):
+    n = x.shape[0]
+    grad = np.zeros((n, 3))
+    e_pp = 0.0
+    f_sum = 0.0
+    count = 0
+    for k in range(i0.shape[0]):
+        i = i0[k]
+        j = j0[k]
+        lx = x[j, 0] - x[i, 0]
+        ly = x[j, 1] - x[i, 1]
+        lz = x[j, 2] - x[i, 2]
+        rs = radii[i] + radii[j]
+        d2 = lx * lx + ly * ly + lz * lz
+        if d2 >= rs * rs:
+            continue
+        d = np.sqrt(d2)
+        g = rs - d
+        sg = np.sqrt(g)
+        e_pp += g * g * sg
+        f = n_pp * g * sg
+        f_sum += f
+        count += 1
+        f = f / d                  # f u = (f / d) l
+        grad[i, 0] += f * lx
+        grad[i, 1] += f * ly
+        grad[i, 2] += f * lz
+        grad[j, 0] -= f * lx
+        grad[j, 1] -= f * ly
+        grad[j, 2] -= f * lz
+    e_pw = 0.0
+    for w in range(wall_points.shape[0]):
+        nx = wall_normals[w, 0]
+        ny = wall_normals[w, 1]
+        nz = wall_normals[w, 2]
+        off = wall_points[w, 0] * nx + wall_points[w, 1] * ny + wall_points[w, 2] * nz
+        for p in range(n):
+            h = radii[p] - (x[p, 0] * nx + x[p, 1] * ny + x[p, 2] * nz - off)
+            if h <= 0.0:
+                continue
+            sh = np.sqrt(h)
+            e_pw += h * h * sh
+            fw = n_pw * h * sh
+            f_sum += fw
+            count += 1
+            grad[p, 0] -= fw * nx
+            grad[p, 1] -= fw * ny
+            grad[p, 2] -= fw * nz
+    return 0.4 * n_pp * e_pp, 0.4 * n_pw * e_pw, grad, f_sum, count
+
+
+if AVAILABLE:
+    _energy_gradient_jit = numba.njit(cache=True, nogil=True, fastmath=False)(_energy_gradient)
+else:  # pragma: no cover
+    _energy_gradient_jit = None
+
+
+def energy_gradient(x, radii, i0, j0, wall_points, wall_normals, n_pp: float, n_pw: float):
+    """(E_pp J, E_pw J, gradient (N, 3) N, sum of contact forces N, contacts) of positions
+    x (N, 3); see the module docstring."""
+    if not AVAILABLE:
+        raise RuntimeError("gma.pma.compiled needs numba (pip install numba, pinned in "
+                           "pyproject.toml); or use System(..., backend='numpy')")
+    return _energy_gradient_jit(np.ascontiguousarray(x, dtype=np.float64),
+                                np.ascontiguousarray(radii, dtype=np.float64),
+                                np.ascontiguousarray(i0, dtype=np.int64),
+                                np.ascontiguousarray(j0, dtype=np.int64),
+                                np.ascontiguousarray(wall_points, dtype=np.float64),
+                                np.ascontiguousarray(wall_normals, dtype=np.float64),
+                                float(n_pp), float(n_pw))

@@ -1,0 +1,127 @@
+"""gma.pma.compiled (the numba energy and gradient) against the numpy kernel, and the
+minimiser's own L-BFGS against scipy's L-BFGS-B."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gma import geometry
+from gma.conventions import strain_tensor
+from gma.pma import compiled, driver, kernel
+from gma.pma.minimize import FIRST_ORDER, minimize
+from gma.pma.system import System
+
+E_, NU, R = 7e9, 0.3, 250e-6
+LAW = kernel.Law.from_material(E_, NU, R)
+
+
+def _sheared_packing(tiny_packing, strain=0.03, shear=0.01):
+    """The tiny packing compressed and sheared affinely (overlaps everywhere, tilted walls)."""
+    pk = tiny_packing
+    A0 = np.diag(pk.box)
+    c0 = 0.5 * np.asarray(pk.box, dtype=float)
+    e = strain_tensor([0.0, 0.0, strain, shear, 0.0, 0.0])
+    A, c, x = geometry.deform(A0, c0, pk.positions, e, "tilt")
+    pts, nrm = geometry.walls(A, c)
+    return x, pts, nrm, c
+
+
+@pytest.mark.parametrize("polydisperse", [False, True])
+def test_compiled_energy_and_gradient_equal_the_numpy_kernel(tiny_packing, polydisperse):
+    x, pts, nrm, c = _sheared_packing(tiny_packing)
+    radii = np.full(len(x), R)
+    if polydisperse:
+        radii = radii * np.random.default_rng(3).uniform(0.9, 1.1, len(x))
+    law = kernel.Law(LAW.n_pp, 0.7 * LAW.n_pw)     # distinct wall constant: no mix-up passes
+    pairs = kernel.candidate_pairs(x, radii, 0.4 * R)
+    cc = kernel.find_contacts(x, radii, pairs, pts, nrm)
+    assert cc.n_pp > 50 and cc.n_pw > 10
+    epp, epw = kernel.energies(cc, law)
+    g = kernel.gradient(cc, law)
+    f, fw = kernel.contact_forces(cc, law)
+    cpp, cpw, cg, f_sum, count = compiled.energy_gradient(x, radii, pairs[:, 0], pairs[:, 1],
+                                                          pts, nrm, law.n_pp, law.n_pw)
+    assert cpp == pytest.approx(epp, rel=1e-12)
+    assert cpw == pytest.approx(epw, rel=1e-12)
+    np.testing.assert_allclose(cg, g, rtol=0, atol=1e-12 * np.abs(g).max())
+    assert count == cc.n_pp + cc.n_pw
+    assert f_sum == pytest.approx(f.sum() + fw.sum(), rel=1e-12)
+
+
+def test_compiled_kernel_of_a_configuration_without_contacts():
+    x = np.array([[0.0, 0.0, 0.0], [5 * R, 0.0, 0.0]])
+    epp, epw, g, f_sum, count = compiled.energy_gradient(
+        x, np.full(2, R), np.array([0]), np.array([1]), np.zeros((0, 3)), np.zeros((0, 3)),
+        LAW.n_pp, LAW.n_pw)
+    assert (epp, epw, f_sum, count) == (0.0, 0.0, 0.0, 0)
+    assert not g.any()
+
+
+def test_system_backends_give_the_same_relaxed_state(tiny_scene, tiny_packing):
+    """A small increment (1e-3) from a jammed equilibrium (eps33 = 0.10) relaxed with either
+    backend: the same minimum (energy to 1e-9, positions to 1e-6 R) and the residual the
+    minimiser saw equals the one measured from the contacts.  (From far off, e.g. the
+    unjammed packing straight to 0.10, round-off alone can pick a different minimum.)"""
+    law = kernel.Law.from_scene(tiny_scene)
+    A0, c0, _, _ = driver._die(tiny_scene.box0, 0.0)
+    A1, c1, pts1, nrm1 = driver._die(tiny_scene.box0, 0.10)
+    s = System(tiny_packing.radii, law, pts1, nrm1, c1, backend="numpy")
+    r1 = driver.relax_increment(s, driver._premap(A0, c0, tiny_packing.positions, A1, c1),
+                                tiny_scene)
+    assert r1.converged
+    A, c, pts, nrm = driver._die(tiny_scene.box0, 0.101)
+    x0 = driver._premap(A1, c1, r1.x.reshape(-1, 3), A, c)
+    out = {}
+    for backend in System.BACKENDS:
+        s = System(tiny_packing.radii, law, pts, nrm, c, backend=backend)
+        r = driver.relax_increment(s, x0, tiny_scene)
+        assert r.converged, (backend, r.message)
+        m = s.measure(r.x, geometry.volume(A))
+        assert r.residual == pytest.approx(m["residual"], rel=1e-9)
+        out[backend] = r
+    a, b = out["compiled"], out["numpy"]
+    assert a.energy == pytest.approx(b.energy, rel=1e-9)
+    assert np.abs(a.x - b.x).max() < 1e-6 * R
+
+
+def test_system_rejects_an_unknown_backend():
+    pts, nrm = geometry.walls(np.eye(3) * 1e-2, np.full(3, 5e-3))
+    with pytest.raises(ValueError, match="backend 'fortran' is not one of"):
+        System(np.full(2, R), LAW, pts, nrm, np.full(3, 5e-3), backend="fortran")
+
+
+def _rosenbrock(n=40):
+    def fun(x):
+        a, b = x[:-1], x[1:]
+        E = float(np.sum(100.0 * (b - a * a) ** 2 + (1 - a) ** 2))
+        g = np.zeros_like(x)
+        g[:-1] = -400.0 * a * (b - a * a) - 2.0 * (1 - a)
+        g[1:] += 200.0 * (b - a * a)
+        return E, g
+    return fun
+
+
+@pytest.mark.parametrize("method", sorted(FIRST_ORDER))
+def test_first_order_methods_find_the_rosenbrock_minimum(method):
+    """Each first-order method alone (no Newton: max_iterations=0) reaches the minimum of a
+    40-dimensional Rosenbrock valley, reports its evaluations and keeps to its budget."""
+    fun = _rosenbrock()
+    x0 = np.full(40, -0.5)
+    res = minimize(fun, None, x0, lambda x, g: float(np.abs(g).max()), 1e-8, max_iterations=0,
+                   first_order_until=1e-8, first_order_iterations=20000, x_scale=1.0, block=1,
+                   first_order=method)
+    assert res.converged, res.message
+    np.testing.assert_allclose(res.x, 1.0, atol=1e-6)
+    assert 0 < res.fallback_iterations <= 20000
+    short = minimize(fun, None, x0, lambda x, g: float(np.abs(g).max()), 1e-8, max_iterations=0,
+                     first_order_until=1e-8, first_order_iterations=50, x_scale=1.0, block=1,
+                     first_order=method)
+    # scipy's L-BFGS-B checks its budget between iterations, so it may end a line search past it
+    assert not short.converged
+    assert short.fallback_iterations <= 50 + (5 if method == "scipy-lbfgsb" else 0)
+    assert short.energy < fun(x0)[0]
+
+
+def test_minimize_rejects_an_unknown_first_order_method():
+    with pytest.raises(ValueError, match="first_order 'fire' is not one of"):
+        minimize(_rosenbrock(), None, np.zeros(40), lambda x, g: 0.0, 1e-8, first_order="fire")
