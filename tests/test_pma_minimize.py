@@ -199,3 +199,27 @@ def test_crawling_newton_stops_once_the_first_order_budget_is_spent():
     assert r.newton_iterations <= 12 + 3
     r_long = minimize(fun, soft_hess, x0, res, 1e-12, max_crawl=10 ** 6, **kw)
     assert r_long.iterations == 200 and not r_long.converged
+
+
+def test_stalled_newton_stops_once_the_first_order_budget_is_spent():
+    """A Hessian 20x too stiff: every Newton step is a full one (no crawl) but removes only 5 %
+    of the error.  With the L-BFGS budget spent, max_crawl steps that lower the residual less
+    than tenfold end the call; with the budget left (or max_crawl out of reach) it goes on."""
+    w = np.logspace(0, 6, 40)
+
+    def fun(x):
+        return float(w @ (x * x)), 2 * w * x
+
+    def stiff_hess(x, dofs):
+        return sp.diags(40.0 * w[dofs], format="csc")
+
+    x0 = np.ones(40)
+    res = lambda x, g: float(np.abs(g).max())
+    kw = dict(block=1, first_order_until=1e-30, first_order_iterations=3, max_iterations=200,
+              extrapolate=False)
+    r = minimize(fun, stiff_hess, x0, res, 1e-12, max_crawl=10, **kw)
+    assert not r.converged and "less than tenfold" in r.message
+    assert r.newton_iterations <= 11 + 3
+    assert all(h[3] == 1.0 for h in r.history)          # full steps: the crawl stop did not fire
+    r_long = minimize(fun, stiff_hess, x0, res, 1e-12, max_crawl=10 ** 6, **kw)
+    assert r_long.iterations == 200 and not r_long.converged

@@ -32,8 +32,9 @@ in a row with alpha < 1/4, e.g. at the jamming transition), within a total
 of ``first_order_iterations`` L-BFGS iterations per call; Newton does the
 quadratic end game.  Measured on the small scene: 10-30x faster than Newton
 alone.  Once that budget is spent, ``max_crawl`` crawling steps in a row end
-the call (not converged): at the paper scale's jamming transition 500 such
-Newton steps cost 4 minutes and gained nothing.
+the call (not converged), and so do ``max_crawl`` Newton steps that together
+lower the residual less than tenfold: at the paper scale's jamming transition
+500 such Newton steps cost 4 minutes and gained nothing.
 
 Newton step: H p = -g by a sparse Cholesky (gma.pma.linalg: CHOLMOD; a
 breakdown proves H is not positive definite; SuperLU with diagonal pivots
@@ -216,6 +217,7 @@ def minimize(fun, hess, x0, residual, tol: float, max_iterations: int = 500, spl
     keep = factor            # a factorisation that may be reused
     level = 0                # 0: the Hessian was positive definite last time
     short = 0                # consecutive damped steps
+    after_budget = []        # residuals of the Newton steps after the L-BFGS budget ran out
     since_true = 0
     while res.residual > tol and res.iterations < max_iterations:
         res.iterations += 1
@@ -337,6 +339,14 @@ def minimize(fun, hess, x0, residual, tol: float, max_iterations: int = 500, spl
             res.message = (f"not converged: damped Newton crawled {short} steps in a row "
                            f"(alpha < 1/4) after the L-BFGS budget was spent")
             break
+        if first_order_until is not None and budget <= 0:
+            after_budget.append(res.residual)
+            if (len(after_budget) > max_crawl
+                    and res.residual > 0.1 * after_budget[-1 - max_crawl]):
+                # full steps now and then, but no progress either
+                res.message = (f"not converged: {max_crawl} Newton steps after the L-BFGS budget "
+                               f"was spent lowered the residual less than tenfold")
+                break
         if first_order_until is not None and short >= 3 and res.residual > tol and budget > 0:
             short = 0
             used = res.fallback_iterations
