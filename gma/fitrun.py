@@ -1,7 +1,9 @@
 """The fit table of a run record: ``runs/<scene>/<engine>/fit.csv``.
 
 For every probe point (a step with rows in probes.csv and a row in
-steps.csv) :func:`fit_record`
+steps.csv; or, in a gma.pma record with pma.probes = 'hessian', a row in
+tangent.csv: its exact tangent is fitted instead, flag ``hessian_tangent``)
+:func:`fit_record`
 
 1. reconstructs C from the probe energies (:func:`gma.probes.stiffness_from_probes`):
    E_0 = steps.energy, V = steps.volume (the reference volume of the point),
@@ -108,15 +110,33 @@ def _probe_point(rows: pd.DataFrame, step_row, scheme, energy_noise, contacts=No
         return None, [f"probe rows unusable: {first}; {exc}"]
 
 
-def fit_row(step_row, rows: pd.DataFrame, scheme=None, contacts=None,
-            energy_noise: float = DEFAULT_ENERGY_NOISE, shear_mode: str = "tilt"
-            ) -> tuple[dict, list]:
-    """One fit.csv row (dict) for a probe point, and notes (list of str)."""
+def fit_row(step_row, rows: pd.DataFrame | None, scheme=None, contacts=None,
+            energy_noise: float = DEFAULT_ENERGY_NOISE, shear_mode: str = "tilt",
+            C_hessian: np.ndarray | None = None) -> tuple[dict, list]:
+    """One fit.csv row (dict) for a probe point, and notes (list of str).
+
+    With ``rows`` None and ``C_hessian`` (6, 6) Pa given (a gma.pma record with
+    pma.probes = 'hessian': tangent.csv, no probes), the exact tangent is what is
+    fitted: flag 'hessian_tangent', probe_scheme 'hessian', measurement errors 0.
+    """
     out: dict = {"step": int(step_row["step"]), "eps33": float(step_row["eps33"]),
                  "rel_density": float(step_row["rel_density"])}
     flags: list[str] = []
-    pr, notes = _probe_point(rows, step_row, scheme, energy_noise, contacts, shear_mode)
-    if pr is None:
+    if rows is None:
+        pr, notes = None, []
+    else:
+        pr, notes = _probe_point(rows, step_row, scheme, energy_noise, contacts, shear_mode)
+    if pr is None and C_hessian is not None:
+        C = np.asarray(C_hessian, dtype=float)
+        flags.append("hessian_tangent")
+        if not C.any():
+            flags.append("no_load_bearing")
+        res = fit(C)
+        meas_sd = {k: 0.0 for k in ORTHO9}
+        probe_extra = {"symmetry_defect": 0.0, "probe_condition": 0.0, "probe_scheme": "hessian",
+                       "stress_mismatch": 0.0,
+                       **{f"sigma{lab}_probe": 0.0 for lab in VOIGT_LABELS}}
+    elif pr is None:
         flags += ["probe_error", "no_load_bearing"]
         C = np.zeros((6, 6))
         meas_sd = {k: 0.0 for k in ORTHO9}
@@ -178,13 +198,16 @@ def fit_row(step_row, rows: pd.DataFrame, scheme=None, contacts=None,
     return out, notes + list(getattr(pr, "notes", ()))
 
 
-def fit_record(record, energy_noise: float = DEFAULT_ENERGY_NOISE) -> pd.DataFrame:
+def fit_record(record, energy_noise: float = DEFAULT_ENERGY_NOISE,
+               tangent: pd.DataFrame | None = None) -> pd.DataFrame:
     """The fit.csv table (module docstring) of a run record.
 
     ``record``: anything with ``.steps`` and ``.probes`` (DataFrames with the
     record columns), ``.meta`` (dict; meta['scene']['probes']['scheme'])
     and optionally ``.contact_steps()`` / ``.contacts(step)``
-    (gma.record.Record).  Rows sorted by step.
+    (gma.record.Record).  ``tangent``: gma.pma's tangent.csv; a probe point
+    with a tangent row and no probe rows (pma.probes = 'hessian') is fitted to
+    its exact Hessian tangent (hess_ columns).  Rows sorted by step.
     """
     steps = record.steps
     probes = record.probes
@@ -195,18 +218,23 @@ def fit_record(record, energy_noise: float = DEFAULT_ENERGY_NOISE) -> pd.DataFra
     if hasattr(record, "contact_steps"):
         contact_steps = set(int(s) for s in record.contact_steps())
     rows = []
-    if len(probes) == 0 or len(steps) == 0:
+    hessian = {}
+    if tangent is not None and len(tangent):
+        hessian = {int(r["step"]): _tangent_matrix(r) for _, r in tangent.iterrows()}
+    if (len(probes) == 0 and not hessian) or len(steps) == 0:
         return pd.DataFrame(columns=["step", "eps33", "rel_density", *ORTHO9, *PARAM_NAMES,
                                      *("fit_" + k for k in ORTHO9),
                                      *("err_" + k for k in ORTHO9), "flags",
                                      *("sd_" + p for p in PARAM_NAMES)])
-    by_step = {int(s): g for s, g in probes.groupby(probes["step"].astype(int))}
+    by_step = ({int(s): g for s, g in probes.groupby(probes["step"].astype(int))}
+               if len(probes) else {})
     step_rows = {int(r["step"]): r for _, r in steps.iterrows()}
-    for s in sorted(by_step):
+    for s in sorted(set(by_step) | set(hessian)):
         if s not in step_rows:
             continue
         contacts = record.contacts(s) if s in contact_steps else None
-        row, _ = fit_row(step_rows[s], by_step[s], scheme, contacts, energy_noise, shear_mode)
+        row, _ = fit_row(step_rows[s], by_step.get(s), scheme, contacts, energy_noise,
+                         shear_mode, C_hessian=hessian.get(s))
         rows.append(row)
     table = pd.DataFrame(rows)
     micro_cols = [c for c in table.columns if c.startswith("micro_")]
@@ -216,6 +244,15 @@ def fit_record(record, energy_noise: float = DEFAULT_ENERGY_NOISE) -> pd.DataFra
         table.loc[missing, "flags"] = [";".join(filter(None, (f, "micro_missing")))
                                        for f in table.loc[missing, "flags"]]
     return table.reset_index(drop=True)
+
+
+def _tangent_matrix(row) -> np.ndarray:
+    """(6, 6) Pa from a tangent.csv row's hess_Cij columns (upper triangle, Voigt)."""
+    C = np.zeros((6, 6))
+    for i in range(6):
+        for j in range(i, 6):
+            C[i, j] = C[j, i] = float(row[f"hess_C{i + 1}{j + 1}"])
+    return C
 
 
 def write_table(table: pd.DataFrame, path) -> Path:
@@ -232,7 +269,9 @@ def fit_run_dir(run_dir, out=None) -> int:
     from gma.record import read_record
 
     record = read_record(run_dir)
-    table = fit_record(record)
+    tangent_path = Path(run_dir) / "tangent.csv"
+    tangent = pd.read_csv(tangent_path) if tangent_path.exists() else None
+    table = fit_record(record, tangent=tangent)
     path = write_table(table, Path(out) if out else Path(run_dir) / "fit.csv")
     n_flag = int((table["flags"] != "").sum()) if len(table) else 0
     n_exact = int(table["exact"].sum()) if "exact" in table else 0

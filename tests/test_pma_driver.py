@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from gma import geometry
@@ -321,6 +322,15 @@ def test_pma_probes_setting_chooses_what_is_computed(mode, tiny_scene, tiny_pack
     tan = driver.read_tangent(out / "tangent.csv") if (out / "tangent.csv").exists() else []
     if mode == "hessian":
         assert len(rec.probes) == 0 and "C_hessian" in z and [t["step"] for t in tan] == [k]
+        # a Hessian-only record is fitted to its exact tangent (python -m gma fit)
+        from gma.fitrun import fit_run_dir
+        assert fit_run_dir(out) == 0
+        fit = pd.read_csv(out / "fit.csv")
+        assert list(fit["step"]) == [k] and "hessian_tangent" in fit["flags"][0]
+        assert fit["probe_scheme"][0] == "hessian"
+        assert fit["C33"][0] == pytest.approx(tan[0]["hess_C33"], rel=1e-12)
+        assert fit["C12"][0] == pytest.approx(tan[0]["hess_C12"], rel=1e-12)
+        assert fit["Kn"][0] > 0
     else:
         assert len(rec.probes) == 18 and "C_hessian" not in z and tan == []
 
