@@ -124,7 +124,8 @@ ensemble: | $(VENV_STAMP)
 # the default adds paper (from benchmarks/states) and 10,000 spheres (pma) and YADE small.
 BENCH ?= default
 bench: | $(VENV_STAMP) $(YADE_STAMP)
-	OMP_NUM_THREADS=1 $(PYTHON) benchmarks/bench.py $(if $(filter quick,$(BENCH)),--quick) \
+	OMP_NUM_THREADS=1 $(PYTHON) benchmarks/bench.py $(if $(filter quick,$(BENCH)),--quick,\
+	  --yade-runs paper10 --yade-run-dem-steps 1000 --yade-run-probes 2) \
 	  --csv runs/bench/bench.csv
 
 test: setup

@@ -209,8 +209,11 @@ def bench_yade_run_fixed(name: str, workers: list[int], log, probes: int, dem_st
     if step is not None:
         cks = [c for c in cks if c.name == f"step_{step:04d}.yade.gz"]
     if not cks:
-        raise SystemExit(f"bench: no checkpoint {'of step %d ' % step if step is not None else ''}"
-                         f"in {run}/state; run `make compact SCENE={name} ENGINE=yade` first")
+        # make bench asks for it by default: a clone without the run still benches the rest
+        log(f"yade {name}: skipped, no checkpoint "
+            f"{'of step %d ' % step if step is not None else ''}in {run}/state (run `make "
+            f"compact SCENE={name} ENGINE=yade` for one)")
+        return []
     ck = cks[-1]
     k = int(ck.name[5:9])
     names = [p for p, _ in PROBE_SETS[sc.probes.set]]
