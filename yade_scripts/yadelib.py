@@ -420,7 +420,15 @@ class Sim:
     # --- measurement ---
 
     def measure_step(self) -> None:
-        """One step with the integrator dead: forces and overlaps of the current positions."""
+        """One step with the integrator dead: forces and overlaps of the current positions.
+
+        Measured (paper10, step 13's checkpoint): right after O.load, O.forces sums the
+        measure steps in a row (sphere and wall forces 2x after load() and one state(), 3x
+        after one more, and the next normal step integrates 4x); after any O.run they are
+        exact again (net forces equal gma.pma's to 3e-9).  So only the first residual of a
+        relaxation that follows a load is inflated (it then runs, as it would anyway);
+        energies, overlaps and contact forces come from the interactions, not O.forces.
+        """
         self.newton.dead = True
         try:
             self.O.step()
