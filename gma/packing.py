@@ -115,8 +115,23 @@ def build_packing(count: int, radius: float, box, seed: int, gap: float = 1e-3,
 
     ``gap`` is the target minimum surface gap as a fraction of ``radius``.
     Raises PackingError when the density is above what the quench reaches.
+
+    The quench first runs with free L-BFGS steps (the packings of every scene so
+    far, reproduced exactly); where that fails, again from the same random
+    centres with every coordinate's move per round bounded so that no pair can
+    cross the neighbour list's skin unseen (at 15,000 spheres the free steps
+    moved particles 7 R per round through one another and never converged).
     """
-    from scipy.optimize import minimize
+    try:
+        return _quench(count, radius, box, seed, gap, max_rounds, progress, bounded=False)
+    except PackingError as exc:
+        if progress:
+            progress(f"packing: {exc}; again with moves bounded by the neighbour-list skin")
+        return _quench(count, radius, box, seed, gap, max_rounds, progress, bounded=True)
+
+
+def _quench(count, radius, box, seed, gap, max_rounds, progress, bounded: bool) -> Packing:
+    from scipy.optimize import Bounds, minimize
     from scipy.spatial import cKDTree
 
     t0 = time.perf_counter()
@@ -135,12 +150,17 @@ def build_packing(count: int, radius: float, box, seed: int, gap: float = 1e-3,
     for stage, factor in enumerate(growth):
         r_stage = r_eff * factor
         last = stage == len(growth) - 1
-        for _ in range(max_rounds if last else 3):
+        # bounded moves need more rounds to get as far
+        for _ in range(max_rounds if last else (3 if not bounded else 12)):
             rounds += 1
             pairs = cKDTree(pos).query_pairs(2 * r_stage + skin, output_type="ndarray")
             ref = pos.copy()
+            # two particles moving at most skin/2 each cannot meet unlisted: each
+            # coordinate by at most skin / (2 sqrt 3)
+            lim = skin / (2.0 * np.sqrt(3.0))
+            bounds = Bounds(ref.ravel() - lim, ref.ravel() + lim) if bounded else None
             res = minimize(_penalty, pos.ravel(), args=(pairs, r_stage, box), jac=True,
-                           method="L-BFGS-B",
+                           method="L-BFGS-B", bounds=bounds,
                            options={"maxiter": 400, "ftol": 0.0, "gtol": 1e-14 * radius,
                                     "maxcor": 20})
             pos = res.x.reshape(-1, 3)
@@ -150,7 +170,7 @@ def build_packing(count: int, radius: float, box, seed: int, gap: float = 1e-3,
             if progress:
                 progress(f"packing round {rounds} (radius x{factor:.3f}): largest overlap "
                          f"{worst / radius:.2e} R, moved {moved / radius:.2f} R")
-            if worst < stop and moved < skin / 2:
+            if worst < stop and moved < (lim if bounded else skin / 2):
                 break
         else:
             if last:

@@ -78,3 +78,17 @@ def test_cli_keeps_a_matching_packing_and_rebuilds_another(tmp_path, tiny_scene)
     assert out.read_bytes() == first and out.stat().st_mtime > old   # kept, touched for make
     assert main(["packing", "demo", "--out", str(out)]) == 0          # other particles: rebuilt
     assert load_packing(out).radii.size == 800
+
+
+def test_bounded_quench_gives_an_overlap_free_packing():
+    """The fallback quench (moves bounded by the neighbour-list skin, used where free L-BFGS
+    steps carry spheres through one another: 15,000 spheres at 0.58, 112 s) on 400 spheres."""
+    from gma.packing import _quench, gaps
+    R = 250e-6
+    side = (400 * 4 / 3 * np.pi * R ** 3 / 0.55) ** (1 / 3)
+    box = np.full(3, side)
+    p = _quench(400, R, box, 3, 1e-3, 60, None, bounded=True)
+    pair_gap, wall_gap = gaps(p.positions, R, box)
+    assert pair_gap >= 1e-3 * R * (1 - 1e-9) and wall_gap >= 0.5e-3 * R * (1 - 1e-9)
+    assert np.all(pdist(p.positions) >= 2 * R)
+    assert p.rel_density == pytest.approx(0.55, rel=1e-12)
