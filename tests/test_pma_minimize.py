@@ -178,48 +178,40 @@ def test_huge_overlaps_near_relative_density_099(tiny_scene, tiny_packing):
     assert C33 == pytest.approx(t.hessian[2, 2], rel=1e-3)
 
 
-def test_crawling_newton_stops_once_the_first_order_budget_is_spent():
-    """A Hessian 1000x too soft: every Newton step is cut to alpha ~ 1e-3 and the energy drops
-    5 % a step.  With the L-BFGS budget spent, max_crawl such steps end the call, reported as
-    not converged; with max_crawl out of reach it crawls on to max_iterations."""
-    w = np.logspace(0, 6, 40)       # ill-conditioned: three L-BFGS iterations do not solve it
+def _newton_with_a_wrong_hessian(scale: float, max_crawl: int):
+    """minimize() on an ill-conditioned quadratic (three L-BFGS iterations do not solve it) with
+    the L-BFGS budget spent at once and a Hessian ``scale`` times the true one."""
+    w = np.logspace(0, 6, 40)
 
     def fun(x):
         return float(w @ (x * x)), 2 * w * x
 
-    def soft_hess(x, dofs):
-        return sp.diags(2e-3 * w[dofs], format="csc")
+    def wrong_hess(x, dofs):
+        return sp.diags(2.0 * scale * w[dofs], format="csc")
 
-    x0 = np.ones(40)
-    res = lambda x, g: float(np.abs(g).max())
-    kw = dict(block=1, first_order_until=1e-30, first_order_iterations=3, max_iterations=200,
-              extrapolate=False)
-    r = minimize(fun, soft_hess, x0, res, 1e-12, max_crawl=10, **kw)
+    return minimize(fun, wrong_hess, np.ones(40), lambda x, g: float(np.abs(g).max()), 1e-12,
+                    max_crawl=max_crawl, block=1, first_order_until=1e-30,
+                    first_order_iterations=3, max_iterations=200, extrapolate=False)
+
+
+def test_crawling_newton_stops_once_the_first_order_budget_is_spent():
+    """A Hessian 1000x too soft: every Newton step is cut to alpha ~ 1e-3 and the energy drops
+    5 % a step.  With the L-BFGS budget spent, max_crawl such steps end the call, reported as
+    not converged; with max_crawl out of reach it crawls on to max_iterations."""
+    r = _newton_with_a_wrong_hessian(1e-3, max_crawl=10)
     assert not r.converged and "crawled" in r.message
     assert r.newton_iterations <= 12 + 3
-    r_long = minimize(fun, soft_hess, x0, res, 1e-12, max_crawl=10 ** 6, **kw)
+    r_long = _newton_with_a_wrong_hessian(1e-3, max_crawl=10 ** 6)
     assert r_long.iterations == 200 and not r_long.converged
 
 
 def test_stalled_newton_stops_once_the_first_order_budget_is_spent():
     """A Hessian 20x too stiff: every Newton step is a full one (no crawl) but removes only 5 %
     of the error.  With the L-BFGS budget spent, max_crawl steps that lower the residual less
-    than tenfold end the call; with the budget left (or max_crawl out of reach) it goes on."""
-    w = np.logspace(0, 6, 40)
-
-    def fun(x):
-        return float(w @ (x * x)), 2 * w * x
-
-    def stiff_hess(x, dofs):
-        return sp.diags(40.0 * w[dofs], format="csc")
-
-    x0 = np.ones(40)
-    res = lambda x, g: float(np.abs(g).max())
-    kw = dict(block=1, first_order_until=1e-30, first_order_iterations=3, max_iterations=200,
-              extrapolate=False)
-    r = minimize(fun, stiff_hess, x0, res, 1e-12, max_crawl=10, **kw)
+    than tenfold end the call; with max_crawl out of reach it goes on to max_iterations."""
+    r = _newton_with_a_wrong_hessian(20.0, max_crawl=10)
     assert not r.converged and "less than tenfold" in r.message
     assert r.newton_iterations <= 11 + 3
     assert all(h[3] == 1.0 for h in r.history)          # full steps: the crawl stop did not fire
-    r_long = minimize(fun, stiff_hess, x0, res, 1e-12, max_crawl=10 ** 6, **kw)
+    r_long = _newton_with_a_wrong_hessian(20.0, max_crawl=10 ** 6)
     assert r_long.iterations == 200 and not r_long.converged
