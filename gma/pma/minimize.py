@@ -430,17 +430,15 @@ def _lbfgs_burst(fun, residual, res: MinimizeResult, tol, iterations, x_ref, sto
     head = 0
     count = 0
     while count < iterations and r > stop:
+        slope = np.nan
         if pairs:
             order = (head - 1 - np.arange(pairs)) % memory    # newest first
             d = _two_loop(g, S, Y, rho, order)
-        else:
-            gmax = float(np.max(np.abs(g))) or 1.0
-            d = -g * (1e-3 * scale / gmax)
-        slope = float(g @ d)
+            slope = float(g @ d)
         if not (np.isfinite(slope) and slope < 0):
+            # no curvature pairs yet, or no descent from them: steepest descent, 1e-3 x_scale
             pairs = 0
-            gmax = float(np.max(np.abs(g))) or 1.0
-            d = -g * (1e-3 * scale / gmax)
+            d = -g * (1e-3 * scale / (float(np.max(np.abs(g))) or 1.0))
             slope = float(g @ d)
         alpha = _cap(d, 0.25 * scale, block)
         accepted = False
