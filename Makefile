@@ -1,15 +1,14 @@
 # The harness's entry points.  `make help` lists them.
-# demo (800 spheres, 5 probe points) is the default: `make report` on it takes about 7 min on a
-# fresh 2-core machine; small (1,000 spheres, 9 points) takes 20-30 min, almost all of it YADE.
+# demo (800 spheres, 5 probe points) is the default; small (1,000 spheres, 9 points) takes
+# longer, almost all of it YADE (how long each takes: docs/performance.md).
 SCENE   ?= demo
 ENGINE  ?= yade
 THREADS ?=
 # Probe relaxations (gma.parallel): serial | local (a pool of WORKERS, default all cores) | dask
 # (SCHEDULER=tcp://host:port, or a LocalCluster of WORKERS processes when empty).
-# Default serial: at tiny and small a task's set-up (a yade start, ~3 s; a pma factorisation)
-# costs more than its probe (make bench BENCH=quick, seconds per probe point: pma small 0.15
-# serial, 1.13 on 1 worker, 0.59 on 2; YADE tiny 2.0 serial, 22 on 1 worker, 11 on 2);
-# use local or dask where one probe takes tens of seconds (YADE at paper scale).
+# Default serial: at tiny and small a task's set-up (a yade start; a pma factorisation) costs
+# more than its probe (make bench, docs/performance.md "Parallel probes"); use local or dask
+# where one probe takes tens of seconds (YADE at paper scale).
 EXECUTOR  ?= serial
 WORKERS   ?=
 SCHEDULER ?=
@@ -21,7 +20,7 @@ YADE    := yade
 VENV_STAMP := .venv/.installed
 YADE_STAMP := .venv/.yade-checked
 
-.PHONY: help setup setup-python setup-yade setup-browser packing compact fit report report-only shear-modes study bench variation jamming jamming-periodic reference \
+.PHONY: help setup setup-python setup-yade setup-browser packing compact fit report report-only shear-modes study bench docs variation jamming jamming-periodic reference \
         ensemble test test-fast clean clean-runs
 .DELETE_ON_ERROR:
 
@@ -37,6 +36,7 @@ help:
 	@echo "make jamming [SCENE=demo] [ENGINE=pma|yade]  the jamming point of the run (bisection)"
 	@echo "make jamming-periodic                 periodic jamming against the literature (docs/jamming.md)"
 	@echo "make bench [BENCH=quick]             speed figures (printed and runs/bench/bench.csv)"
+	@echo "make docs                            docs/performance.md's tables from the existing CSVs"
 	@echo "make test                            the whole test suite (what CI runs)"
 	@echo "make packing [SCENE=demo]           the initial packing runs/<scene>/packing.npz"
 	@echo "make setup                           venv from pyproject.toml, Debian's yade if missing"
@@ -146,9 +146,10 @@ reference:
 	done; du -sh reference/$(SCENE)* 2>/dev/null | tail -n 20
 
 # What accuracy costs in time (gma.study): reports/<scene>/study.csv from the finished records.
-# STUDY=quick: one probe point, a few settings (about a minute on tiny).
+# STUDY=quick: one probe point, a few settings.
 # STUDY=yade-settings (SCENE=paper10): YADE's relaxation settings at the paper size from the
-# kept state, reports/<scene>/yade_settings.{csv,md} (no record needed; about 1-2 h of one core).
+# kept state, reports/<scene>/yade_settings.{csv,md} (no record needed; the longest study).
+# How long each takes: docs/performance.md (make docs renders the study tables there).
 STUDY ?= default
 study: $(if $(filter yade-settings,$(STUDY)),,$(foreach e,$(ENGINES),$(RUN)/$(e)/complete)) \
        | $(VENV_STAMP) $(YADE_STAMP)
@@ -201,13 +202,19 @@ jamming-periodic: | $(VENV_STAMP)
 	OMP_NUM_THREADS=1 $(PYTHON) -m gma.jamming_periodic --sizes $(JAMMING_SIZES) \
 	  --seeds $(JAMMING_SEEDS) --out reports/jamming
 
-# Speed figures (benchmarks/bench.py): BENCH=quick for tiny and small only (a few minutes);
-# the default adds paper (from benchmarks/states) and 10,000 spheres (pma) and YADE small.
+# Speed figures (benchmarks/bench.py): BENCH=quick for pma tiny and small, YADE tiny and the
+# paper-size YADE rate on fewer DEM steps; the default adds paper (from benchmarks/states) and
+# 10,000 spheres (pma), YADE small and the YADE pool on runs/paper10. Then docs/performance.md's
+# tables rendered from the CSVs (benchmarks/render_performance.py; make docs does only that).
 BENCH ?= default
 bench: | $(VENV_STAMP) $(YADE_STAMP)
 	OMP_NUM_THREADS=1 $(PYTHON) benchmarks/bench.py $(if $(filter quick,$(BENCH)),--quick,\
 	  --yade-runs paper10 --yade-run-dem-steps 1000 --yade-run-probes 2) \
 	  --csv runs/bench/bench.csv
+	$(PYTHON) benchmarks/render_performance.py
+
+docs: | $(VENV_STAMP)
+	$(PYTHON) benchmarks/render_performance.py
 
 test: setup
 	$(PYTHON) -m pytest -q

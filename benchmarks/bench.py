@@ -39,17 +39,19 @@ measurement with the host's CPU model, so machines and loads can be compared ove
 Growth with N: for each figure, the exponent a of figure ~ N^a fitted (least
 squares in log-log) over the sizes measured, printed and written as rows with
 scene = 'growth'.  All rows go to --csv (long format: engine, scene,
-particles, figure, value).  Nothing is asserted.  The machine is shared: the
-1- and 2-worker runs are measured one after the other in the same run, so
-their ratio is the figure to compare; absolute seconds vary with the load.
+particles, figure, value; each measured row also with time, the UTC time its block of
+figures was finished, and load1_start, load1_end, the 1-minute load average at the block's
+start and end, in which the benchmark's own processes count).  Nothing is asserted.
+benchmarks/render_performance.py renders the CSVs into docs/performance.md (make bench runs
+it at the end).  The machine is shared: the 1- and 2-worker runs are measured one after
+the other in the same run, so their ratio is the figure to compare; absolute seconds vary
+with the load.
 
 --quick: sizes tiny,small and YADE tiny, and the paper-size YADE rate on fewer DEM steps
-(300 with -j1, 150 with -j2; a couple of minutes).  Measured:
-tiny, small, paper (from its kept state) and YADE tiny, small in about 5 min on
-a quiet 2-core machine.  The size above the paper is 10,000 spheres: gma.packing
-does not pack 15,000 at 0.58 (it stops with the largest overlap 1.94 R, a
-generator limit at that size); without a kept state a size's coarse approach
-crosses the jamming transition at minutes per step.
+(300 with -j1, 150 with -j2).  How long the benchmark takes: docs/performance.md.  The
+size above the paper is 10,000 spheres: gma.packing does not pack 15,000 at 0.58 (it stops
+with the largest overlap 1.94 R, a generator limit at that size); without a kept state a
+size's coarse approach crosses the jamming transition at minutes per step.
 """
 from __future__ import annotations
 
@@ -302,6 +304,15 @@ def growth(rows: list[dict]) -> list[dict]:
     return out
 
 
+def stamped(new: list[dict], load1_start: float) -> list[dict]:
+    """The rows of one block of figures with when it finished (``time``, UTC) and the machine's
+    1-minute load average at its start and end (``load1_start``, ``load1_end``)."""
+    import datetime
+    t = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    end = os.getloadavg()[0]
+    return [{**r, "time": t, "load1_start": load1_start, "load1_end": end} for r in new]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", default="tiny,small,paper,10000",
@@ -342,22 +353,29 @@ def main(argv=None) -> int:
     log(f"bench: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f} at start")
     rows = []
     for size in [s for s in args.sizes.split(",") if s]:
-        rows += bench_pma(size, workers, log, Path(args.states) if args.states else None)
+        load0 = os.getloadavg()[0]
+        rows += stamped(bench_pma(size, workers, log, Path(args.states) if args.states else None),
+                        load0)
         write_csv(args.csv, rows + growth(rows))
     for name in [s for s in args.yade.split(",") if s]:
-        rows += bench_yade(name, workers, log, work)
+        load0 = os.getloadavg()[0]
+        rows += stamped(bench_yade(name, workers, log, work), load0)
         write_csv(args.csv, rows + growth(rows))
     for name in [s for s in args.yade_runs.split(",") if s]:
+        load0 = os.getloadavg()[0]
         if args.yade_run_dem_steps:
-            rows += bench_yade_run_fixed(name, workers, log, args.yade_run_probes or 2,
-                                         args.yade_run_dem_steps, args.yade_run_step)
+            rows += stamped(bench_yade_run_fixed(name, workers, log, args.yade_run_probes or 2,
+                                                 args.yade_run_dem_steps, args.yade_run_step),
+                            load0)
         else:
-            rows += bench_yade_run(name, workers, log, args.yade_run_probes)
+            rows += stamped(bench_yade_run(name, workers, log, args.yade_run_probes), load0)
         write_csv(args.csv, rows + growth(rows))
     if args.yade_paper:
         import bench_yade as by
-        rows += by.paper_rate(args.yade_paper, [1, 2], [int(n) for n in paper_steps.split(",")],
-                              100 if args.quick else 200, work, log=log)
+        load0 = os.getloadavg()[0]
+        rows += stamped(by.paper_rate(args.yade_paper, [1, 2],
+                                      [int(n) for n in paper_steps.split(",")],
+                                      100 if args.quick else 200, work, log=log), load0)
         write_csv(args.csv, rows + growth(rows))
     g = growth(rows)
     write_csv(args.csv, rows + g)
