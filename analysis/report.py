@@ -225,6 +225,16 @@ def _flatten(d: dict, prefix="") -> dict:
     return out
 
 
+def _common_hash(meta: dict) -> str:
+    """Scene.common_hash of a record's stored scene (the physics and path both engines
+    share; each engine's own solver section may differ); the full hash if it cannot be read."""
+    from gma import scene as scene_mod
+    try:
+        return scene_mod.from_dict(meta.get("scene") or {}).common_hash
+    except scene_mod.SceneError:
+        return meta.get("scene_hash", "")
+
+
 def _scene_section(doc: Doc, sr: SceneRuns):
     doc.h(2, "What was run")
     runs = sr.engines
@@ -233,9 +243,10 @@ def _scene_section(doc: Doc, sr: SceneRuns):
     desc = scene.get("scene", {}).get("description", "") if scene else ""
     if desc:
         doc.p(f"Scene `{sr.scene}`: {desc}")
-    hashes = {e: m.get("scene_hash", "") for e, m in metas.items()}
+    hashes = {e: _common_hash(m) for e, m in metas.items()}
     if len(set(hashes.values())) > 1:
-        doc.p("**Warning: the engines' records were made with different scenes** ("
+        doc.p("**Warning: the engines' records were made with different scenes** (the "
+              "sections both engines share hash to "
               + ", ".join(f"{e}: `{h}`" for e, h in hashes.items())
               + "); the comparisons below compare different runs.")
     rows = []

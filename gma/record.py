@@ -174,8 +174,24 @@ def read_csv_rows(path: Path, required) -> tuple[list[str], list[dict], list[str
     return header, rows, dropped
 
 
+def _same_scene_for_engine(meta: dict, scene) -> bool:
+    """The record's stored scene and ``scene`` agree in every section its engine depends on
+    (Scene.engine_hash): another engine's solver settings may differ."""
+    from gma import scene as scene_mod
+    engine = meta.get("engine", "")
+    if engine not in scene_mod.ENGINE_SECTIONS or not isinstance(meta.get("scene"), dict):
+        return False
+    try:
+        stored = scene_mod.from_dict(meta["scene"])
+    except scene_mod.SceneError:
+        return False
+    if stored.hash != meta.get("scene_hash"):
+        return False        # the stored scene is not the one the hash was taken of
+    return stored.engine_hash(engine) == scene.engine_hash(engine)
+
+
 def _check_hash(run_dir, meta: dict, scene) -> None:
-    if meta.get("scene_hash") != scene.hash:
+    if meta.get("scene_hash") != scene.hash and not _same_scene_for_engine(meta, scene):
         done = (Path(run_dir) / "complete").exists()
         raise RecordError(
             f"{run_dir}: the record was made with scene hash {meta.get('scene_hash')}, the "

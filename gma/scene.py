@@ -106,6 +106,15 @@ def _strictly_increasing_strains(v):
     return None
 
 
+#: engine -> the scene section holding that engine's own solver settings
+ENGINE_SECTIONS = {"yade": "yade", "pma": "pma"}
+
+
+def _digest(settings: dict) -> str:
+    text = json.dumps(settings, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
 SCHEMA: dict[str, dict[str, Field]] = {
     "scene": {
         "name": Field(str, REQUIRED, "Scene name; the run directory is runs/<name>/."),
@@ -339,8 +348,23 @@ class Scene:
 
         Identifies the run: a new setting whose default keeps the old behaviour
         leaves the hash, and so the records made before it, unchanged."""
-        text = json.dumps(self.explicit_dict(), sort_keys=True, separators=(",", ":"))
-        return hashlib.sha256(text.encode()).hexdigest()[:16]
+        return _digest(self.explicit_dict())
+
+    def engine_hash(self, engine: str) -> str:
+        """The hash of what ``engine``'s record depends on: every section but the other
+        engines' own ([yade] settings cannot change a gma.pma record, nor [pma] a YADE one).
+        A record stays valid for a scene whose other engine's settings were tuned."""
+        if engine not in ENGINE_SECTIONS:
+            raise SceneError(f"engine {engine!r}: unknown; known engines: {', '.join(ENGINE_SECTIONS)}")
+        skip = set(ENGINE_SECTIONS.values()) - {ENGINE_SECTIONS[engine]}
+        return _digest({k: v for k, v in self.explicit_dict().items() if k not in skip})
+
+    @property
+    def common_hash(self) -> str:
+        """The hash of the sections both engines share (the physics and the path): two
+        records of the same common hash ran the same experiment, each with its own solver."""
+        skip = set(ENGINE_SECTIONS.values())
+        return _digest({k: v for k, v in self.explicit_dict().items() if k not in skip})
 
     # --- derived geometry, used by both engines ---
 

@@ -507,6 +507,52 @@ def test_a_scene_changed_after_a_finished_run_is_refused(pma_run, tmp_path):
         _check_record(pma_run["out"], scene_mod.load(scene))
 
 
+def _scene_with(tmp_path, name, section, line):
+    """tiny.toml with ``line`` added to ``[section]`` (appended: TOML allows one table once,
+    so the section must not exist yet, or the line goes at the end of the last one)."""
+    text = (SCENES / "tiny.toml").read_text()
+    if f"[{section}]" in text:
+        head, tail = text.split(f"[{section}]", 1)
+        text = f"{head}[{section}]\n{line}{tail}"
+    else:
+        text += f"\n[{section}]\n{line}\n"
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def test_the_other_engines_settings_do_not_invalidate_a_record(pma_run, tmp_path):
+    """A gma.pma record depends on the common sections and [pma]: tuning YADE's damping in
+    the scene keeps it valid (resume, fit, report); tuning [pma] or the physics does not."""
+    yade_tuned = scene_mod.load(_scene_with(tmp_path, "yade.toml", "yade", "damping = 0.25"))
+    base = scene_mod.load(SCENES / "tiny.toml")
+    assert yade_tuned.hash != base.hash
+    assert yade_tuned.engine_hash("pma") == base.engine_hash("pma")
+    assert yade_tuned.engine_hash("yade") != base.engine_hash("yade")
+    assert yade_tuned.common_hash == base.common_hash
+    record.check_scene(pma_run["out"], yade_tuned)          # no error
+    from analysis.data import load_engine
+    tuned_file = tmp_path / "yade.toml"
+    er = load_engine(pma_run["out"], "pma", scene_file=tuned_file)
+    assert er.record is not None and not any("scene changed" in p for p in er.problems)
+    pma_tuned = scene_mod.load(_scene_with(tmp_path, "pma.toml", "pma", "first_order = \"fire\""))
+    assert pma_tuned.engine_hash("pma") != base.engine_hash("pma")
+    assert pma_tuned.engine_hash("yade") == base.engine_hash("yade")
+    with pytest.raises(RecordError, match="scene changed"):
+        record.check_scene(pma_run["out"], pma_tuned)
+    physics = scene_mod.load(_changed_scene(tmp_path))
+    assert physics.common_hash != base.common_hash
+    with pytest.raises(RecordError, match="scene changed"):
+        record.check_scene(pma_run["out"], physics)
+    # a stored scene that does not hash to the recorded hash is not trusted
+    meta = json.loads((pma_run["out"] / "meta.json").read_text())
+    forged = tmp_path / "forged"
+    forged.mkdir()
+    (forged / "meta.json").write_text(json.dumps(dict(meta, scene=pma_tuned.to_dict())))
+    with pytest.raises(RecordError, match="scene changed"):
+        record.check_scene(forged, pma_tuned)
+
+
 @pytest.mark.yade
 def test_yade_refuses_a_changed_scene_of_a_finished_run(pma_run, tmp_path):
     """A finished record (meta.json, complete) of the old scene, and YADE on the new one."""
