@@ -49,6 +49,18 @@ def _sizes(args) -> int:
     return 0
 
 
+def _paths(args) -> int:
+    from analysis.paths import PathDataError, write_paths_report
+    from gma.statefunctions import StateFunctionError
+    try:
+        res = write_paths_report(args.runs_, args.runs, args.out, args.engine, args.name)
+    except (PathDataError, StateFunctionError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(res["md"])
+    return 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m analysis", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -67,6 +79,14 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="reports")
     p.add_argument("--engine", default="pma", choices=("pma", "yade"))
     p.set_defaults(func=_sizes)
+    p = sub.add_parser("paths", help="what the GMA parameters are functions of across loading "
+                       "paths: reports/<name>/paths.{md,png}, paths_*.csv")
+    p.add_argument("runs_", nargs="+", metavar="RUN", help="run directories, one per path")
+    p.add_argument("--runs", default="runs")
+    p.add_argument("--out", default="reports")
+    p.add_argument("--engine", default="pma", choices=("pma", "yade"))
+    p.add_argument("--name", default=None, help="report name (default: the runs joined by '+')")
+    p.set_defaults(func=_paths)
     args = parser.parse_args(argv)
     from gma.record import RecordError
     from gma.scene import SceneError

@@ -1,0 +1,191 @@
+"""What the GMA parameters are functions of: the collapse across loading paths and the
+out-of-sample prediction (gma.statefunctions), from records.
+
+    python -m analysis paths RUN [RUN ...] [--engine pma] [--runs runs] [--out reports]
+        [--name NAME]
+
+Each RUN is a run directory name under --runs (``<runs>/<RUN>/<engine>/``, a record with its
+fit.csv), one loading path each; the lateral ratio r = deps11/deps33 is read from the
+record's scene (0, the die, when the scene has none).  Per probe point: the fitted
+parameters (points flagged unjammed or without a load-bearing network are left out:
+gma.stats.EXCLUDE_PARAM_FLAGS), the measured C, and the state variables: the mean
+pressure from steps.csv, the coordination without rattlers, the mean normal force and the
+contact-normal fabric deviator from contacts/step_<k>.npz.
+
+Writes reports/<NAME>/paths.md, paths_collapse.csv, paths_prediction.csv and
+paths_collapse.png, paths_prediction.png (NAME defaults to the runs joined by '+').
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from analysis.data import load_engine
+from gma import statefunctions as sf
+from gma.conventions import ORTHO9
+from gma.stats import EXCLUDE_PARAM_FLAGS
+
+
+class PathDataError(ValueError):
+    """A record cannot give a path table; the message names the file and what is missing."""
+
+
+def _flags(v) -> set:
+    return set(filter(None, (x.strip() for x in str(v).split(";")))) if isinstance(v, str) else set()
+
+
+def contact_state(npz: Path) -> tuple[float, float]:
+    """(mean normal force of the loaded particle-particle contacts, fabric deviator)."""
+    if not npz.exists():
+        raise PathDataError(f"{npz}: missing (the probe point's contacts; rerun the record)")
+    with np.load(npz) as z:
+        for key in ("fn", "normal", "is_wall"):
+            if key not in z.files:
+                raise PathDataError(f"{npz}: no '{key}' array")
+        keep = (~z["is_wall"].astype(bool)) & (z["fn"] > 0)
+        fn, normals = z["fn"][keep], z["normal"][keep]
+    if not len(fn):
+        return math.nan, math.nan
+    return float(np.mean(fn)), sf.fabric_deviator(normals)
+
+
+def lateral_ratio(meta: dict) -> float:
+    return float((meta.get("scene") or {}).get("loading", {}).get("lateral_ratio", 0.0))
+
+
+def path_table(run_dir: Path, engine: str, name: str) -> sf.PathTable:
+    er = load_engine(run_dir, engine)
+    if er.record is None or not er.has_fit:
+        raise PathDataError(f"{run_dir}: " + ("; ".join(er.problems) or "no record or fit.csv")
+                            + f" (run `make compact` and `make fit` for {name})")
+    fit = er.fit
+    keep = [not (_flags(f) & set(EXCLUDE_PARAM_FLAGS)) for f in fit.get("flags", [""] * len(fit))]
+    fit = fit[np.array(keep, dtype=bool)]
+    fit = fit.dropna(subset=list(sf.PARAMS))
+    steps = er.record.steps.set_index("step")
+    rows = []
+    for _, r in fit.iterrows():
+        k = int(r["step"])
+        s = steps.loc[k]
+        f_mean, dev = contact_state(run_dir / "contacts" / f"step_{k:04d}.npz")
+        rows.append({"step": k, "eps33": float(r["eps33"]),
+                     "pressure": float(s["sigma11"] + s["sigma22"] + s["sigma33"]) / 3.0,
+                     "coordination": float(s["coordination"]), "mean_force": f_mean,
+                     "fabric_deviator": dev,
+                     **{p: float(r[p]) for p in sf.PARAMS}, **{c: float(r[c]) for c in ORTHO9}})
+    t = pd.DataFrame(rows)
+    if not len(t):
+        raise PathDataError(f"{run_dir}/fit.csv: no probe point with fitted parameters")
+    state = {v: t[v].to_numpy() for v in (*sf.STATE_VARIABLES, sf.FABRIC_VARIABLE)}
+    return sf.PathTable(name, state, {p: t[p].to_numpy() for p in sf.PARAMS},
+                        t[list(ORTHO9)].to_numpy(), t["eps33"].to_numpy(),
+                        lateral_ratio(er.meta))
+
+
+def collapse_table(paths) -> pd.DataFrame:
+    rows = []
+    for param in sf.PARAMS:
+        for rank, c in enumerate(sf.rank_collapses(paths, param)):
+            rows.append({"param": param, "variable": c.variable, "rank": rank + 1,
+                         "pooled_rms": c.pooled_rms, "own_rms": c.own_rms, "ratio": c.ratio,
+                         **{f"rms_{k}": v for k, v in c.per_path_rms.items()}})
+    return pd.DataFrame(rows)
+
+
+def prediction_table(preds) -> pd.DataFrame:
+    rows = []
+    for pr in preds:
+        rows.append({"path": pr.path, "trained_on": "+".join(pr.trained_on),
+                     **{f"var_{k}": v for k, v in pr.variables.items()},
+                     **{k: v for k, v in pr.median_abs_error.items()}})
+    return pd.DataFrame(rows)
+
+
+def _fmt_rms(param: str, v: float) -> str:
+    return f"{100 * v:.1f} %" if param in sf.STIFFNESS_PARAMS else f"{v:.3f}"
+
+
+def write_paths_report(names, runs="runs", out="reports", engine="pma", name=None) -> dict:
+    paths = [path_table(Path(runs) / n / engine, engine, n) for n in names]
+    name = name or "+".join(names)
+    odir = Path(out) / name
+    odir.mkdir(parents=True, exist_ok=True)
+    col = collapse_table(paths)
+    col.to_csv(odir / "paths_collapse.csv", index=False)
+    lines = [f"# What the GMA parameters are functions of: {len(paths)} loading paths ({engine})",
+             "", "Paths (lateral ratio r = deps11/deps33; probe points used, unjammed ones left out):", ""]
+    lines += [f"- `{p.name}`: r = {p.lateral_ratio:g}, {len(p)} points, eps33 "
+              f"{p.eps33.min():.3f} .. {p.eps33.max():.3f}" for p in paths]
+    lines += ["", "## Collapse", "",
+              "One function of the state variable fitted to all paths (pooled) against each path's "
+              "own fit of the same quadratic form (own). A ratio near 1 is a collapse; Kn, Ks in "
+              "relative (log) units, the fabric parameters in absolute units. "
+              + "; ".join(f"{k}: {v}" for k, v in sf.STATE_VARIABLES.items())
+              + f"; {sf.FABRIC_DESCRIPTION}.", "",
+              "| parameter | state variable | pooled rms | own rms | ratio |", "|---|---|---|---|---|"]
+    for _, r in col.iterrows():
+        best = " (best)" if r["rank"] == 1 else ""
+        lines.append(f"| {r['param']} | {r['variable']}{best} | {_fmt_rms(r['param'], r['pooled_rms'])} "
+                     f"| {_fmt_rms(r['param'], r['own_rms'])} | {r['ratio']:.2f} |")
+    res = {"md": odir / "paths.md", "collapse": col}
+    _fig_collapse(paths, col, odir / "paths_collapse.png")
+    lines += ["", "![collapse](paths_collapse.png)"]
+    if len(paths) >= 3:
+        preds = sf.leave_one_out(paths)
+        pt = prediction_table(preds)
+        pt.to_csv(odir / "paths_prediction.csv", index=False)
+        lines += ["", "## Out-of-sample prediction", "",
+                  "C along each path from the state functions fitted on the other paths (each "
+                  "parameter's best variable on those paths), through the GMA model; median "
+                  "|predicted - measured| / |measured| over the path's points:", "",
+                  "| path | " + " | ".join(ORTHO9) + " |", "|---|" + "---|" * len(ORTHO9)]
+        for pr in preds:
+            lines.append(f"| {pr.path} | " + " | ".join(f"{100 * pr.median_abs_error[k]:.1f} %"
+                                                        for k in ORTHO9) + " |")
+        _fig_prediction(preds, odir / "paths_prediction.png")
+        lines += ["", "![prediction](paths_prediction.png)"]
+        res["prediction"] = pt
+    else:
+        lines += ["", f"The out-of-sample prediction needs three or more paths ({len(paths)} given)."]
+    res["md"].write_text("\n".join(lines) + "\n")
+    return res
+
+
+def _fig_collapse(paths, col, path: Path) -> None:
+    from analysis.figures import new_figure, save_figure
+    fig = new_figure((12, 6.5))
+    axes = fig.subplots(2, 3).ravel()
+    for ax, param in zip(axes, sf.PARAMS):
+        best = col[(col["param"] == param) & (col["rank"] == 1)].iloc[0]
+        v = best["variable"]
+        for p in paths:
+            ax.plot(p.state[v], p.params[param], "o-", ms=3, label=f"{p.name} (r = {p.lateral_ratio:g})")
+        f = sf.fit_state_function(paths, param, v)
+        xs = np.linspace(*f.x_range, 100)
+        ax.plot(xs, f(xs), "k--", lw=1, label="pooled fit")
+        if param in sf.STIFFNESS_PARAMS:
+            ax.set_xscale("log")
+            ax.set_yscale("log")
+        ax.set_xlabel(v)
+        ax.set_title(f"{param}: ratio {best['ratio']:.2f}")
+    axes[0].legend(fontsize=7)
+    axes[-1].axis("off")
+    save_figure(fig, path)
+
+
+def _fig_prediction(preds, path: Path) -> None:
+    from analysis.figures import new_figure, save_figure
+    fig = new_figure((8, 3.6))
+    ax = fig.subplots()
+    w = 0.8 / len(preds)
+    x = np.arange(len(ORTHO9))
+    for i, pr in enumerate(preds):
+        ax.bar(x + i * w, [100 * pr.median_abs_error[k] for k in ORTHO9], w, label=pr.path)
+    ax.set_xticks(x + 0.4 - w / 2, ORTHO9)
+    ax.set_ylabel("median |error| (%)")
+    ax.set_title("C predicted out of sample from the other paths' state functions")
+    ax.legend(fontsize=7)
+    save_figure(fig, path)
