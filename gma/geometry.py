@@ -17,10 +17,15 @@ import numpy as np
 from gma.conventions import N_WALLS, affine_map
 
 
-def compaction_box(box0, eps33: float) -> tuple[np.ndarray, np.ndarray]:
-    """(A, c) of the die after nominal axial strain eps33: bottom fixed, top moved down."""
-    lx, ly, lz0 = (float(v) for v in box0)
-    lz = lz0 * (1.0 - eps33)
+def compaction_box(box0, eps33: float, lateral_ratio: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """(A, c) of the box after nominal axial strain eps33 on the axisymmetric path of
+    ``lateral_ratio`` r = eps11/eps33 = eps22/eps33 (nominal strains, compression positive):
+    r = 0 is the die, r = 1 isotropic compression, r = -1/2 isochoric to first order.  The
+    lower corner stays at the origin (the bottom and the x-, y- walls fixed, the others moved
+    in), so the die's top alone moves."""
+    lx0, ly0, lz0 = (float(v) for v in box0)
+    lat = 1.0 - float(lateral_ratio) * eps33
+    lx, ly, lz = lx0 * lat, ly0 * lat, lz0 * (1.0 - eps33)
     return np.diag([lx, ly, lz]), np.array([lx / 2, ly / 2, lz / 2])
 
 

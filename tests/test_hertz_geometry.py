@@ -53,6 +53,27 @@ def test_walls_of_axis_aligned_and_tilted_box():
     assert geometry.volume(A2) == pytest.approx(geometry.volume(A) * np.linalg.det(np.eye(3) - de))
 
 
+def test_axisymmetric_paths_of_the_lateral_ratio():
+    box0 = (1.0, 2.0, 3.0)
+    for e in (0.0, 0.1, 0.3):
+        A0, c0 = geometry.compaction_box(box0, e)
+        A, c = geometry.compaction_box(box0, e, 0.0)
+        np.testing.assert_array_equal(A, A0)           # r = 0 is the die, bit for bit
+        np.testing.assert_array_equal(c, c0)
+        np.testing.assert_array_equal(np.diag(A)[:2], box0[:2])
+        Ai, ci = geometry.compaction_box(box0, e, 1.0)  # isotropic: every edge by 1 - e
+        np.testing.assert_allclose(np.diag(Ai), np.array(box0) * (1 - e), rtol=1e-15)
+        np.testing.assert_allclose(ci, np.diag(Ai) / 2, rtol=1e-15)   # lower corner at 0
+        Ah, _ = geometry.compaction_box(box0, e, -0.5)  # isochoric to first order
+        v = geometry.volume(Ah) / np.prod(box0)
+        assert v == pytest.approx((1 + e / 2) ** 2 * (1 - e), rel=1e-14)
+        assert abs(v - 1) <= e ** 2        # no first-order volume change
+        # the nominal strains of the box are (r e, r e, e)
+        Ar, _ = geometry.compaction_box(box0, e, 0.5)
+        np.testing.assert_allclose(1 - np.diag(Ar) / np.array(box0), [0.5 * e, 0.5 * e, e],
+                                   atol=1e-15)
+
+
 def test_slide_mode_keeps_walls_for_pure_shear_and_matches_tilt_for_normal():
     A, c = geometry.compaction_box((1.0, 1.0, 1.0), 0.1)
     x = np.random.default_rng(0).random((5, 3))
