@@ -477,6 +477,10 @@ class RecordWriter:
         """The row (dict of strings) of the last complete step, or None."""
         return self._steps[-1] if self._steps else None
 
+    def committed_rows(self) -> list[dict]:
+        """The steps.csv rows committed so far (dicts of strings)."""
+        return [dict(r) for r in self._steps]
+
     def state_path(self, step: int, suffix: str) -> Path:
         """Engine checkpoint path of a step, e.g. state/step_0007.yade.gz."""
         return self.state_dir / f"step_{step:04d}{suffix}"

@@ -161,7 +161,7 @@ def test_record_is_complete_and_consistent(tiny_run, tiny_scene):
                                     "energy_gradient_compiled",
                                     "newton_sparse_cholesky_linesearch", "first_order_lbfgs",
                                     "hessian_tangent"]
-    assert meta["timings"]["total_s"] > 0
+    assert meta["timings"]["seconds_total"] > 0
     tan = driver.read_tangent(out / "tangent.csv")
     assert [int(t["step"]) for t in tan] == probe_steps
     assert all(c in tan[0] for c in driver.TANGENT_COLUMNS)
@@ -243,7 +243,7 @@ def test_resume_after_sigkill_mid_probe_equals_uninterrupted(tiny_run, tiny_scen
     for x, y in zip(ta, tb):
         assert y["hess_C33"] == pytest.approx(x["hess_C33"], rel=RESUME_RTOL)
     meta = json.loads((out / "meta.json").read_text())
-    assert meta["timings"]["total_s"] > 0
+    assert meta["timings"]["seconds_total"] > 0
 
 
 def test_divergence_stops_with_the_step_and_cause_and_keeps_the_record(

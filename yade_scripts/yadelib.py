@@ -43,7 +43,7 @@ import time
 
 import numpy as np
 
-from gma import geometry, hertz
+from gma import compaction, geometry, hertz
 from gma.conventions import EFFECTS, N_WALLS, WALL_NAMES, probe_signs, wall_particle_id
 
 # Box wall thickness in radii: >= 2 R so that no centre crosses a wall's mid-plane
@@ -80,7 +80,7 @@ class UnsupportedEffect(ValueError):
     """The scene asks for something this YADE model does not simulate."""
 
 
-class Divergence(RuntimeError):
+class Divergence(compaction.Divergence):
     """The dynamic relaxation blew up; the message names the step and the cause."""
 
 

@@ -34,7 +34,8 @@ def main(argv=None) -> int:
 
     from gma import scene as scene_mod
     from gma.packing import PackingError
-    from gma.pma.driver import DivergenceError, compact
+    from gma.compaction import Divergence
+    from gma.pma.driver import compact
     from gma.record import RecordError
     from gma import parallel
 
@@ -68,7 +69,7 @@ def main(argv=None) -> int:
         from gma.usererror import os_error_message
         print(f"error: {os_error_message(exc)}", file=sys.stderr)
         return 2
-    except DivergenceError as exc:
+    except Divergence as exc:
         print(f"error: diverged: {exc}", file=sys.stderr)
         return 3
     return 0

@@ -1,21 +1,15 @@
-"""Die compaction with the in-house quasi-static engine, written as a run record.
+"""The in-house engine's compaction pieces: relaxation with the scene's budget, the checks
+that declare a run diverged, probes and their rearrangement flags, the tangent table and the
+checkpoints; ``compact`` runs the compaction (gma.compaction's driver over
+gma.pma.engine.PmaEngine).
 
-``compact(scene, packing, out)`` follows ``scene.compaction_steps()``: at each
-step the die of ``gma.geometry.compaction_box`` is moved to the step's eps33,
-the particles are mapped affinely with it (``gma.geometry.deform`` and the
-translation of the box centre), and the energy is minimised
-(``gma.pma.minimize``) until the residual of ``gma.geometry.residual`` is
-below ``scene.pma.tolerance``.  Each step writes, in this order (the step
-row commits the step, ``gma.record``):
-
-1. ``contacts/step_NNNN.npz`` (step 0 and probe points): record.CONTACT_KEYS,
-   positions, radii, wall_points, wall_normals, volume, eps33, step, and at
-   probe points the exact tangent ``C_hessian``, ``C_affine``,
-   ``C_nonaffine`` (6, 6) Pa;
-2. at probe points the probe rows (``probes.csv``) and the tangent row
-   (``tangent.csv``);
-3. the checkpoint ``state/step_NNNN.npz`` (positions);
-4. the ``steps.csv`` row.
+Each compaction step maps the particles affinely into the step's die (``map_to_die``) and
+minimises the energy (``gma.pma.minimize``) until the residual of ``gma.geometry.residual`` is
+below ``scene.pma.tolerance``.  The contacts file of step 0 and of each probe point holds
+record.CONTACT_KEYS, positions, radii, wall_points, wall_normals, volume, eps33, step, energy,
+sigma, and at probe points the exact tangent ``C_hessian``, ``C_affine``, ``C_nonaffine``
+(6, 6) Pa; tangent.csv a row per probe point (TangentTable); state/step_NNNN.npz the
+positions.
 
 Probe points (``scene.pma.probes``): 'relax' relaxes each perturbation of the
 scene's probe set (``scene.probes``: set, magnitude h, scheme, shear mode)
@@ -38,31 +32,26 @@ measured at the end are 0.56 R (small scene, relative density 0.983) and
 them, and an overlap of 0.75 R (centres 1.25 R apart, a wall 0.25 R from a
 centre) is reached on this path only by a runaway relaxation.
 
-Resume: re-running on an existing record continues after its last complete
-step from that step's checkpoint (RecordWriter(resume=True) drops probe rows
-of an interrupted probe point; tangent.csv rows of uncommitted steps are
-dropped likewise).  The state is the positions alone (box from eps33), and
-the computation is deterministic, so a resumed run reproduces an
-uninterrupted one.  At the end the empty file ``<out>/complete`` is written.
+Resume: the state is the positions alone (the box comes from the loading path), and the
+computation is deterministic, so a resumed run reproduces an uninterrupted one; tangent.csv
+rows of uncommitted steps are dropped on resume.
 """
 from __future__ import annotations
 
 import csv
 import io
 import json
-import os
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
 from gma import geometry, record
+from gma.compaction import Divergence
 from gma.conventions import EFFECTS, PROBE_SETS, STRAIN_COLUMNS, probe_signs, strain_tensor
 from gma.packing import validate_packing
 from gma.pma import kernel, minimize
 from gma.pma.system import VOIGT_WEIGHTS, System
-from gma.progress import format_duration
 
 ENGINE = "pma"
 ENGINE_VERSION = "gma.pma 1"
@@ -140,7 +129,7 @@ TANGENT_COLUMNS = (("step", "eps33", "volume", "n_network", "n_rattlers", "secon
                    + tuple(p + n for p in TANGENT_PREFIXES for n in TANGENT_NAMES))
 
 
-class DivergenceError(RuntimeError):
+class DivergenceError(Divergence):
     """The relaxation ran away; the message names the step and the cause."""
 
 
@@ -364,11 +353,6 @@ def probe_task(task: dict) -> dict:
         system.set_walls(pts, nrm, task["c"])
 
 
-# How the log line names a step's state (gma.geometry.classify_state).
-STATE_WORDS = {geometry.STATE_JAMMED: "jammed", geometry.STATE_UNJAMMED: "unjammed",
-               geometry.STATE_NOT_CONVERGED: "NOT CONVERGED"}
-
-
 def unjammed_tangent(system: System, x, volume: float):
     """The tangent of an unjammed state (classify): C = 0, flag 'unjammed', no solve."""
     from gma.pma.system import Tangent
@@ -468,194 +452,36 @@ def compaction_die(box0, eps33):
 
 
 def map_to_die(A_prev, c_prev, x, A, c):
-    """Map x affinely from die (A_prev, c_prev) to die (A, c): geometry.deform by the
-    axial strain increment about the old centre, then the centre's translation."""
-    de33 = 1.0 - A[2, 2] / A_prev[2, 2]
-    _, _, x2 = geometry.deform(A_prev, c_prev, x, np.diag([0.0, 0.0, de33]), "tilt")
+    """Map x affinely from the axis-aligned box (A_prev, c_prev) to the axis-aligned box (A, c):
+    geometry.deform by the strain increment 1 - l_a / l_a,prev of each axis about the old
+    centre, then the centre's translation.  Per axis, so that an axis whose length does not
+    change gets an exactly zero strain."""
+    A_prev = np.asarray(A_prev, dtype=float)
+    A = np.asarray(A, dtype=float)
+    for M, which in ((A_prev, "A_prev"), (A, "A")):
+        if np.any(M != np.diag(np.diag(M))):
+            raise ValueError(f"map_to_die: {which} is not an axis-aligned box: {M.tolist()}")
+    de = np.diag(1.0 - np.diag(A) / np.diag(A_prev))
+    _, _, x2 = geometry.deform(A_prev, c_prev, x, de, "tilt")
     return x2 + (c - c_prev)
-
-
 
 
 def compact(scene, packing_path, out_dir, resume: bool = True, verbose: bool = False,
             log=None, stop_after: int | None = None, executor=None) -> Path:
-    """Run (or resume) the compaction (``_compact``), then release the run directory's lock
-    (gma.record.WriterLock), so that another process may resume it while this one goes on."""
-    try:
-        return _compact(scene, packing_path, out_dir, resume, verbose, log, stop_after, executor)
-    finally:
-        record.WriterLock(out_dir).release_all()
+    """Run (or resume) the compaction of ``scene`` (Scene or path) with gma.pma: the driver
+    gma.compaction.compact over gma.pma.engine.PmaEngine; returns out_dir.
 
-
-def _compact(scene, packing_path, out_dir, resume: bool = True, verbose: bool = False,
-             log=None, stop_after: int | None = None, executor=None) -> Path:
-    """Run (or resume) the compaction of ``scene`` (Scene or path); returns out_dir.
-
-    ``stop_after``: stop after committing that step (tests); ``log``: a
-    function taking a line (default: print to stdout, flushed); ``executor``:
-    a gma.parallel executor for the probe relaxations (relax_probes; default
-    serial, here).
+    ``stop_after``: stop after committing that step (tests); ``log``: a function taking a
+    line (default: print to stdout, flushed); ``executor``: a gma.parallel executor for the
+    probe relaxations (relax_probes; default serial, here); ``verbose``: a line per probe.
     """
-    from gma import scene as scene_mod
+    from gma import compaction, scene as scene_mod
+    from gma.pma.engine import PmaEngine, PmaOptions
 
-    if log is None:
-        def log(line):
-            print(line, flush=True)
-    t_session = time.perf_counter()
     if not hasattr(scene, "pma"):
         scene = scene_mod.load(scene)
-    out = Path(out_dir)
-    pk = validate_packing(packing_path, scene)   # the same checks and messages as YADE's
-    p = scene.particles
-    if (out / "complete").exists():
-        record.check_scene(out, scene)      # a scene edited since is refused, not reported
-        log(f"{out}: complete already (delete the directory to rerun)")
-        return out
-    writer = record.RecordWriter(out, ENGINE, scene=scene, resume=resume,
-                                 engine_version=ENGINE_VERSION, effects=EFFECTS,
-                                 engines_used=engines_used(scene))
-    law = kernel.Law.from_scene(scene)
-    path = scene.compaction_steps()
-    probe_steps = scene.probe_steps()
-    probe_index = {s: j for j, s in enumerate(probe_steps)}
-    K = len(path)
-    done = writer.completed_steps()
-    tangents = TangentTable(out / "tangent.csv", done)
-    want_hessian = scene.pma.probes in ("hessian", "both")
-    want_relax = scene.pma.probes in ("relax", "both")
-
-    if done:
-        last = max(done)
-        if sorted(done) != list(range(last + 1)):
-            raise record.RecordError(f"{out}/steps.csv: steps {sorted(done)} are not 0..{last}")
-        ck = writer.state_path(last, ".npz")
-        if not ck.exists():
-            raise record.RecordError(f"{ck}: checkpoint of the last complete step {last} is "
-                                     f"missing; delete {out} to start over")
-        x = load_checkpoint(ck)
-        start = last + 1
-        A_prev, c_prev, _, _ = compaction_die(scene.box0, path[last])
-        log(f"pma: resuming {scene.name} after step {last} (eps33 = {path[last]:.4f}), "
-            f"{K - start} steps left")
-    else:
-        x = np.array(pk.positions, dtype=float)
-        start = 0
-        A_prev, c_prev, _, _ = compaction_die(scene.box0, 0.0)
-        log(f"pma: compacting {scene.name}: {p.count} spheres, {K} steps to eps33 = "
-            f"{path[-1]:.4f}, {len(probe_steps)} probe points ({scene.pma.probes})")
-
-    A0, c0, pts0, nrm0 = compaction_die(scene.box0, path[start] if start < K else 0.0)
-    system = System(pk.radii, law, pts0, nrm0, c0)
-    timings = {"compaction_s": 0.0, "probes_relax_s": 0.0, "tangent_s": 0.0}
-    step_times = []
-    for k in range(start, K):
-        t_step = time.perf_counter()
-        eps = path[k]
-        A, c, pts, nrm = compaction_die(scene.box0, eps)
-        x = map_to_die(A_prev, c_prev, x, A, c)
-        system.set_walls(pts, nrm, c)
-        where = f"step {k} (eps33 = {eps:.4f})"
-        r = relax_increment(system, x, scene)
-        x = r.x.reshape(-1, 3)
-        check_state(system, x, where)
-        V = geometry.volume(A)
-        m = system.measure(x, V)
-        state = classify(system, m, scene)
-        unjammed = state == geometry.STATE_UNJAMMED
-        stats = geometry.contact_statistics(m["contacts"]["id1"], m["contacts"]["id2"], p.count)
-        timings["compaction_s"] += time.perf_counter() - t_step
-        is_probe = k in probe_index
-        arrays = None
-        probe_note = ""
-        if is_probe or k == 0:
-            arrays = dict(m["contacts"])
-            arrays.update(positions=x, radii=pk.radii, wall_points=pts, wall_normals=nrm,
-                          volume=V, eps33=eps, step=k, energy=m["energy"], sigma=m["sigma"])
-        if is_probe:
-            j = probe_index[k]
-            tan = None
-            phi_e = kernel.strain_derivatives(system.contacts(x), law, x, c, pts, nrm,
-                                              scene.probes.shear_mode).phi_e
-            if want_hessian:
-                t0 = time.perf_counter()
-                if unjammed:     # no load-bearing network by the energy criterion: C = 0
-                    tan = unjammed_tangent(system, x, V)
-                else:
-                    tan = system.tangent(x, V, scene.probes.shear_mode)
-                    if state == geometry.STATE_NOT_CONVERGED:
-                        tan.flags.append(geometry.STATE_NOT_CONVERGED)
-                timings["tangent_s"] += time.perf_counter() - t0
-                arrays.update(C_hessian=tan.hessian, C_affine=tan.affine,
-                              C_nonaffine=tan.nonaffine)
-            rows = []
-            if want_relax and unjammed:
-                rows = unjammed_probe_rows(system, A, c, x, k, scene, m)
-            elif want_relax:
-                t0 = time.perf_counter()
-                # no load-bearing network (all rattlers): its contacts of vanishing
-                # overlap converge like the compaction increments
-                no_network = bool(system.rattlers(x).all())
-                # the equilibrium Hessian's factor for modified Newton: the tangent's
-                # (exact) when it was computed, else the relaxation's last one
-                fac0 = tan.factor if tan is not None and tan.factor is not None else r.factor
-                rows = relax_probes(system, A, c, x, k, scene, factor=fac0,
-                                    progress=log if verbose else None,
-                                    first_order_until=(scene.pma.first_order_until or None) if no_network else None,
-                                    executor=executor)
-                flag_rearrangements(rows, m["energy"], phi_e,
-                                    tangent_K(tan) if tan is not None else None,
-                                    floor_abs=energy_floor(law, system.radius))
-                timings["probes_relax_s"] += time.perf_counter() - t0
-                for row in rows:
-                    row.pop("q", None)
-            flagged = [f"{r_['probe']}{r_['sign']:+d}:{r_['flag']}" for r_ in rows if r_["flag"]]
-            probe_note = (f" | probe point {j + 1}/{len(probe_steps)}"
-                          + (f": C33 = {tan.hessian[2, 2]:.4g} Pa" if tan is not None else "")
-                          + (f", {len(rows)} probes" if rows else "")
-                          + (f", flagged {', '.join(flagged)}" if flagged else "")
-                          + (f", tangent {';'.join(tan.flags)}" if tan is not None and tan.flags else ""))
-            writer.write_contacts(k, arrays)
-            if rows:
-                writer.append_probes(rows)
-            if tan is not None:
-                tangents.append(k, eps, tan)
-        elif k == 0:
-            writer.write_contacts(k, arrays)
-        save_checkpoint(writer.state_path(k, ".npz"), x, k, eps)
-        sec = time.perf_counter() - t_step
-        row = {"step": k, "eps33": eps, "lx": A[0, 0], "ly": A[1, 1], "lz": A[2, 2], "volume": V,
-               "energy_pp": m["energy_pp"], "energy_pw": m["energy_pw"], "energy": m["energy"],
-               "W": m["energy"] / V, "sigma11": m["sigma"][0, 0], "sigma22": m["sigma"][1, 1],
-               "sigma33": m["sigma"][2, 2], "rel_density": scene.particle_volume / V,
-               "n_contacts": stats["n_contacts"], "n_wall_contacts": stats["n_wall_contacts"],
-               "coordination": stats["coordination"], "n_rattlers": stats["n_rattlers"],
-               "residual": m["residual"], "seconds": sec,
-               # as YADE's: converged = a classified state (unjammed, or jammed to tolerance)
-               "converged": state != geometry.STATE_NOT_CONVERGED, "state": state,
-               "iterations": r.iterations, "probe_point": bool(is_probe),
-               "factorizations": r.factorizations, "first_order_evaluations": r.fallback_iterations,
-               "max_overlap": m["max_overlap"] / system.radius}
-        writer.append_step(row)
-        prior = writer.meta.get("timings", {})
-        writer.write_meta(timings={
-            "total_s": prior.get("total_s", 0.0) + sec,
-            **{key: prior.get(key, 0.0) + (timings[key] if key in timings else 0.0)
-               for key in ("compaction_s", "probes_relax_s", "tangent_s")}})
-        for key in timings:
-            timings[key] = 0.0
-        step_times.append(sec)
-        A_prev, c_prev = A, c
-        elapsed = time.perf_counter() - t_session
-        left = K - 1 - k
-        per_step = float(np.mean(step_times))
-        log(f"step {k}/{K - 1} eps33 = {eps:.4f}: E = {m['energy']:.4e} J, sigma33 = "
-            f"{m['sigma'][2, 2]:.4e} Pa, residual {m['residual']:.1e}, {r.iterations} it, "
-            f"{STATE_WORDS[state]} ({sec:.2f} s; elapsed "
-            f"{format_duration(elapsed)}, left ~{format_duration(per_step * left)}){probe_note}")
-        if stop_after is not None and k >= stop_after:
-            return out
-    total = time.perf_counter() - t_session
-    writer.write_meta(timings={"last_session_s": total}, finished=time.strftime("%Y-%m-%dT%H:%M:%S%z"))
-    _atomic_write(out / "complete", b"")
-    log(f"pma: {scene.name} complete ({format_duration(total)} this session); record in {out}")
-    return out
+    packing = validate_packing(packing_path, scene)
+    engine = PmaEngine(scene, packing.radii, PmaOptions(verbose=verbose, executor=executor))
+    options = compaction.CompactionOptions(resume=resume, stop_after=stop_after,
+                                           log=log or compaction.print_line)
+    return compaction.compact(engine, scene, packing, out_dir, options)
