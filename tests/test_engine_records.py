@@ -1,0 +1,47 @@
+"""The compaction driver reproduces the records of the drivers it replaced.
+
+tests/data/records/<scene>/<engine>/ holds the tables and meta.json of tiny (gma.pma and
+YADE) and demo (gma.pma) made by the two engine-specific drivers before gma.compaction; the
+current driver made records equal to them in every column but the seconds (and meta.json but
+its timings).  tiny with gma.pma is rerun here; tests/record_compare.py says how to rerun the
+others.
+"""
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+
+from record_compare import compare_records
+
+RECORDS = Path(__file__).parent / "data" / "records"
+
+
+@pytest.mark.slow
+def test_tiny_pma_record_equals_the_kept_one_but_the_timings(tiny_scene, tiny_packing, tmp_path):
+    from gma.fitrun import fit_run_dir
+    from gma.pma import driver
+
+    packing = tmp_path / "packing.npz"
+    tiny_packing.save(packing)
+    out = tmp_path / "pma"
+    driver.compact(tiny_scene, packing, out, log=lambda line: None)
+    assert fit_run_dir(out) == 0
+    assert compare_records(RECORDS / "tiny" / "pma", out) == []
+
+
+def test_the_comparison_names_a_changed_value_and_ignores_the_seconds(tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(RECORDS / "tiny" / "pma", run)
+    steps = run / "steps.csv"
+    lines = steps.read_text().splitlines()
+    header = lines[0].split(",")
+    row = lines[5].split(",")
+    row[header.index("seconds")] = "123.0"
+    steps.write_text("\n".join(lines[:5] + [",".join(row)] + lines[6:]) + "\n")
+    assert compare_records(RECORDS / "tiny" / "pma", run) == []
+    row[header.index("energy")] = repr(float(row[header.index("energy")]) * (1 + 1e-15))
+    steps.write_text("\n".join(lines[:5] + [",".join(row)] + lines[6:]) + "\n")
+    diffs = compare_records(RECORDS / "tiny" / "pma", run)
+    assert len(diffs) == 1 and diffs[0].startswith("steps.csv: row 4 (step 4), energy:"), diffs
