@@ -16,8 +16,9 @@ or load its state.  Per step the driver
 1. imposes the step's box (``impose_box``: walls moved, particles mapped affinely),
 2. relaxes (``relax``; the engine measures the relaxed state),
 3. saves the checkpoint (the equilibrium, before any probe),
-4. probes at probe points (``probe``: probes.csv rows, arrays for the contacts file),
-5. writes contacts/step_NNNN.npz (step 0 and probe points) and the probe rows,
+4. probes at probe points (``probe``: the probes.csv rows, written as they come, and arrays
+   for the contacts file),
+5. writes contacts/step_NNNN.npz (step 0 and probe points),
 6. commits the step with its steps.csv row,
 
 and starts the next step from the reloaded checkpoint of this one, in an uninterrupted run as
@@ -122,8 +123,8 @@ class Relaxed:
 
 @dataclass
 class ProbePoint:
-    """What an engine found at a probe point: the probes.csv rows, arrays added to the
-    contacts file (e.g. an exact tangent), and phrases for the progress line."""
+    """What an engine found at a probe point: the probes.csv rows (recorded already), arrays
+    added to the contacts file (e.g. an exact tangent), and phrases for the progress line."""
     rows: list[dict]
     contacts: dict = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
@@ -170,9 +171,13 @@ class Engine(Protocol):
         gma.record.RecordError naming the file if it cannot be read."""
 
     def probe(self, step: int, eps33: float, checkpoint: Path, where: str,
+              record_rows: Callable[[list[dict]], None],
               log: Callable[[str], None]) -> ProbePoint:
         """Probe the relaxed state (saved in ``checkpoint``): every perturbation of the scene's
-        probe set.  Leaves the engine free to be reloaded from the checkpoint."""
+        probe set.  Each probes.csv row goes to ``record_rows`` once, as soon as it is final
+        (a run killed within a long probe point keeps what it has; the rows of an uncommitted
+        step are dropped on resume), and all of them into the returned ProbePoint.  Leaves the
+        engine free to be reloaded from the checkpoint."""
 
     def step_columns(self, probe_seconds: float) -> dict:
         """The engine's own steps.csv columns of the step just relaxed (after the common
@@ -320,7 +325,8 @@ class _Run:
             j = self.probe_index[k]
             try:
                 point = self.engine.probe(k, eps, ck, f"{where}, probe point {j + 1} of "
-                                                 f"{len(self.probe_index)}", self.log)
+                                          f"{len(self.probe_index)}", self.writer.append_probes,
+                                          self.log)
             except Divergence as exc:
                 raise type(exc)(f"{exc}; the record is intact up to step {k - 1}") from exc
             probe_s = time.perf_counter() - t_probe
@@ -329,8 +335,6 @@ class _Run:
         if recorded:
             self.writer.write_contacts(k, {**relaxed.contacts, "eps33": eps, "step": k,
                                            **(point.contacts if point else {})})
-        if point is not None and point.rows:
-            self.writer.append_probes(point.rows)
         seconds = time.perf_counter() - t_step
         self.writer.append_step(self._step_row(k, eps, box, relaxed, is_probe, seconds, probe_s))
         if not self.engine.keeps_every_checkpoint and k > 0 and (k - 1) not in self.probe_index:

@@ -201,12 +201,12 @@ def reference(scene, positions, eps33: float, log=print) -> dict:
     the Hessian tangent.  Returns C (6, 6) Pa, params, displacement (max over the
     load-bearing network, in R), energy change (relative), seconds, flags."""
     from gma.pma import kernel
-    from gma.pma.driver import compaction_die
+    from gma.pma.driver import scene_die
     from gma.pma.system import System
 
     t0 = time.perf_counter()
     law = kernel.Law.from_scene(scene)
-    A, c, pts, nrm = compaction_die(scene.box0, eps33)
+    A, c, pts, nrm = scene_die(scene, eps33)
     R = scene.particles.radius
     system = System(np.full(len(positions), R), law, pts, nrm, c)
     x0 = np.asarray(positions, dtype=float)
@@ -319,13 +319,13 @@ class PmaPoint:
 
     def __init__(self, scene, record_dir: Path, step: int, eps33: float):
         from gma.pma import kernel
-        from gma.pma.driver import compaction_die, load_checkpoint
+        from gma.pma.driver import load_checkpoint, scene_die
         from gma.pma.system import System
 
         self.scene, self.step, self.eps33 = scene, step, eps33
         self.x = load_checkpoint(record_dir / "state" / f"step_{step:04d}.npz")
         self.law = kernel.Law.from_scene(scene)
-        self.A, self.c, pts, nrm = compaction_die(scene.box0, eps33)
+        self.A, self.c, pts, nrm = scene_die(scene, eps33)
         self.system = System(np.full(len(self.x), scene.particles.radius), self.law, pts, nrm,
                              self.c)
         self.V = geometry.volume(self.A)

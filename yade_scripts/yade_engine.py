@@ -181,18 +181,21 @@ class YadeEngine:
 
     # --- probes ---
 
-    def probe(self, step: int, eps33: float, checkpoint, where: str, log) -> ProbePoint:
+    def probe(self, step: int, eps33: float, checkpoint, where: str, record_rows,
+              log) -> ProbePoint:
         pr = self.scene.probes
         perturbations = PROBE_SETS[pr.set]
         t0 = time.time()
         if self.options.probe_executor == "serial":
             # the driver reloads the checkpoint for the next step itself
             rows = yadelib.run_probes(self.sim, checkpoint, step, perturbations, pr.magnitude,
-                                      pr.scheme, pr.shear_mode, where, progress=log,
+                                      pr.scheme, pr.shear_mode, where,
+                                      on_row=lambda row: record_rows([row]), progress=log,
                                       reload_at_end=False)
         else:
             rows = self._parallel_probes(os.fspath(checkpoint), step,
                                          [n for n, _ in perturbations], where, log)
+            record_rows(rows)
         per_probe = (time.time() - t0) / max(len(rows), 1)
         return ProbePoint(rows, {}, [f"{per_probe:.1f} s per probe"])
 

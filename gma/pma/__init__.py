@@ -3,7 +3,9 @@
 kernel    Hertz energy, gradient, sparse Hessian and strain derivatives (pure functions)
 minimize  damped Newton on the sparse Hessian with an L-BFGS fallback (no physics)
 system    a packing between walls: relax, exact tangent, measurements
-driver    die compaction written as a run record (``python -m gma.pma compact ...``)
+driver    the compaction's pieces: budgets, divergence checks, probes, tangent table,
+          checkpoints; ``compact`` (``python -m gma.pma compact ...``)
+engine    PmaEngine, the engine gma.compaction's driver runs
 
 Cross-check hooks: ``state_from_contacts_npz(path, scene=...)`` and
 ``evaluate_state(positions, radii, wall_points, wall_normals, law)`` recompute

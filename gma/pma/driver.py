@@ -48,7 +48,7 @@ import numpy as np
 
 from gma import geometry, record
 from gma.compaction import Divergence
-from gma.conventions import EFFECTS, PROBE_SETS, STRAIN_COLUMNS, probe_signs, strain_tensor
+from gma.conventions import PROBE_SETS, STRAIN_COLUMNS, probe_signs, strain_tensor
 from gma.packing import validate_packing
 from gma.pma import kernel, minimize
 from gma.pma.system import VOIGT_WEIGHTS, System
@@ -449,6 +449,16 @@ def compaction_die(box0, eps33):
     A, c = geometry.compaction_box(box0, eps33)
     pts, nrm = geometry.walls(A, c)
     return A, c, pts, nrm
+
+
+def scene_die(scene, eps33):
+    """compaction_die of the scene's loading path (gma.compaction.LoadingPath) at ``eps33``:
+    the box the compaction had at that strain."""
+    from gma.compaction import loading_path
+
+    box = loading_path(scene).box(eps33)
+    pts, nrm = box.walls()
+    return box.A, box.c, pts, nrm
 
 
 def map_to_die(A_prev, c_prev, x, A, c):

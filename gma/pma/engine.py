@@ -135,7 +135,8 @@ class PmaEngine:
 
     # --- probes ---
 
-    def probe(self, step: int, eps33: float, checkpoint, where: str, log) -> ProbePoint:
+    def probe(self, step: int, eps33: float, checkpoint, where: str, record_rows,
+              log) -> ProbePoint:
         """The tangent and/or the relaxed probes of the relaxed state (scene.pma.probes)."""
         scene, system, x, box = self.scene, self.system, self.x, self.box
         r, m, state = self.last
@@ -154,6 +155,8 @@ class PmaEngine:
             else:
                 rows = self._relaxed_probes(step, r, m, tangent, pts, nrm,
                                             log if self.options.verbose else None)
+        if rows:
+            record_rows(rows)     # all at once: the flags compare the rows with each other
         if tangent is not None:
             self.tangents.append(step, eps33, tangent)
         notes = []
