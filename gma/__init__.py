@@ -2,8 +2,9 @@
 and the tools that connect it to discrete simulations (YADE and the in-house
 engine ``gma.pma``).
 
-``gma`` never imports YADE. The modules that YADE's own Python imports
-(``gma.scene``, ``gma.record``, ``gma.hertz``, ``gma.conventions``) use the
+``gma`` never imports YADE. The modules that YADE's own Python imports (``gma.scene``,
+``gma.record``, ``gma.hertz``, ``gma.conventions``, ``gma.geometry``, ``gma.packing``,
+``gma.progress``, ``gma.compaction``, ``gma.parallel``, ``gma.yade_process``) use the
 standard library and numpy alone.
 """
 

@@ -90,9 +90,9 @@ REPO = Path(__file__).resolve().parent.parent
 
 def _yade_compact_command(args) -> list[str]:
     """The Makefile's compact target for ENGINE=yade (a yade process running compact.py)."""
-    threads = [f"-j{args.threads}"] if args.threads else []
-    cmd = [args.yade, "-n", "-x", *threads, str(REPO / "yade_scripts" / "compact.py"),
-           "--scene", args.scene_path, "--packing", args.packing, "--out", args.out]
+    from gma.yade_process import COMPACT, yade_command
+    cmd = yade_command(COMPACT, ["--scene", args.scene_path, "--packing", args.packing,
+                                 "--out", args.out], threads=args.threads, yade=args.yade)
     if args.threads:
         cmd += ["--threads", str(args.threads)]
     cmd += ["--probe-executor", args.executor or "serial"]

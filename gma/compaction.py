@@ -240,6 +240,8 @@ def compact(engine: Engine, scene, packing, out_dir,
 
 
 class _Run:
+    """One invocation of the driver on one run directory."""
+
     def __init__(self, engine: Engine, scene, packing, out: Path, options: CompactionOptions):
         self.engine = engine
         self.scene = scene

@@ -83,9 +83,9 @@ def run_member(d: Path, sc, engine="pma", executor=None, log=print, yade_args=()
             driver.compact(sc, pk, out, log=lambda line, _n=name: log(f"  {_n}: {line}"),
                            executor=executor)
         else:
-            cmd = ["yade", "-n", "-x", "-j1", str(REPO / "yade_scripts" / "compact.py"),
-                   "--scene", str(sp), "--packing", str(pk), "--out", str(out), "--threads", "1",
-                   *yade_args]
+            from gma.yade_process import COMPACT, yade_command
+            cmd = yade_command(COMPACT, ["--scene", sp, "--packing", pk, "--out", out,
+                                         "--threads", 1, *yade_args], threads=1)
             r = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
             if r.returncode != 0:
                 raise RuntimeError(f"{name}: yade compact failed ({r.returncode}): "

@@ -67,6 +67,8 @@ import time
 import traceback
 from pathlib import Path
 
+from gma.yade_process import PROBE, yade_command
+
 REPO = Path(__file__).resolve().parent.parent
 KINDS = ("serial", "local", "dask")
 DEFAULT_RETRIES = 2
@@ -394,10 +396,10 @@ def yade_probe_task(task: dict) -> dict:
     """
     with tempfile.TemporaryDirectory(prefix="gma-probe-") as tmp:
         out = os.path.join(tmp, "probe.json")
-        cmd = [task.get("yade", "yade"), "-n", "-x", f"-j{int(task.get('threads', 1))}",
-               str(REPO / "yade_scripts" / "probe.py"), "--scene", task["scene"],
-               "--state", task["state"], "--probes", task["probe"], "--sign", str(task["sign"]),
-               "--out", out, "--quiet"]
+        cmd = yade_command(PROBE, ["--scene", task["scene"], "--state", task["state"],
+                                   "--probes", task["probe"], "--sign", task["sign"],
+                                   "--out", out, "--quiet"],
+                           threads=int(task.get("threads", 1)), yade=task.get("yade", "yade"))
         for kv in task.get("overrides", ()):
             cmd += ["--yade", kv]
         env = dict(os.environ, **WORKER_ENV)

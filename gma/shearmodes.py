@@ -45,6 +45,7 @@ import numpy as np
 from gma import geometry, record
 from gma import scene as scene_mod
 from gma.conventions import PROBE_SETS, STRAIN_COLUMNS, strain_tensor
+from gma.yade_process import PROBE, yade_command
 
 MODES = ("tilt", "slide")
 REPO = Path(__file__).resolve().parent.parent
@@ -146,10 +147,10 @@ def yade_shear_probes(run_dir, step: int, scene_path, names, mode: str, json_pat
         state = Path(run_dir) / "state" / f"step_{step:04d}.yade.gz"
         if not state.exists():
             raise record.RecordError(f"{state}: no checkpoint of probe point {step}")
-        cmd = [yade, "-n", "-x"] + ([f"-j{threads}"] if threads > 1 else []) + [
-            str(REPO / "yade_scripts" / "probe.py"), "--scene", str(scene_path),
-            "--state", str(state), "--out", str(json_path), "--probes", ",".join(names),
-            "--shear-mode", mode, "--quiet"]
+        cmd = yade_command(PROBE, ["--scene", scene_path, "--state", state, "--out", json_path,
+                                   "--probes", ",".join(names), "--shear-mode", mode,
+                                   "--quiet"], threads=threads if threads > 1 else None,
+                           yade=yade)
         t0 = time.time()
         res = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
         if res.returncode != 0 or not json_path.exists():

@@ -96,9 +96,9 @@ from gma import scene as scene_mod
 from gma.conventions import ORTHO9, VOIGT_INDEX
 from gma.fit import PARAM_NAMES, fit
 from gma.probes import stiffness_from_probes
+from gma import yade_process
 
 REPO = Path(__file__).resolve().parent.parent
-PROBE_SCRIPT = REPO / "yade_scripts" / "probe.py"
 REFERENCE_TOLERANCE = 1e-11
 C_FLOOR = 1e-3
 TIE = 0.15
@@ -266,13 +266,13 @@ def yade_baseline(scene) -> dict:
             "threads": 1}
 
 
-def yade_command(scene_path, state, out, setting) -> list[str]:
-    cmd = ["yade", f"-j{int(setting['threads'])}", "-n", "-x", str(PROBE_SCRIPT),
-           "--scene", str(scene_path), "--state", str(state), "--out", str(out),
-           "--magnitudes", repr(float(setting["magnitude"])), "--scheme", setting["scheme"],
-           "--quiet", "--yade", f"tolerance={float(setting['tolerance'])!r}",
-           "--yade", f"damping={float(setting['damping'])!r}"]
-    return cmd
+def yade_probe_command(scene_path, state, out, setting) -> list[str]:
+    """probe.py on one checkpoint with one setting's magnitude, scheme, tolerance, damping."""
+    args = ["--scene", scene_path, "--state", state, "--out", out,
+            "--magnitudes", repr(float(setting["magnitude"])), "--scheme", setting["scheme"],
+            "--quiet", "--yade", f"tolerance={float(setting['tolerance'])!r}",
+            "--yade", f"damping={float(setting['damping'])!r}"]
+    return yade_process.yade_command(yade_process.PROBE, args, threads=int(setting["threads"]))
 
 
 def run_yade(scene_path, state, out: Path, setting, fresh: bool = False) -> tuple[dict, bool]:
@@ -285,7 +285,7 @@ def run_yade(scene_path, state, out: Path, setting, fresh: bool = False) -> tupl
         except (OSError, ValueError):
             pass
     env = dict(os.environ, OMP_NUM_THREADS=str(int(setting["threads"])))
-    cmd = yade_command(scene_path, state, out, setting)
+    cmd = yade_probe_command(scene_path, state, out, setting)
     t0 = time.time()
     r = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, env=env)
     if r.returncode != 0 or not out.exists():
