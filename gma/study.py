@@ -96,9 +96,9 @@ from gma import scene as scene_mod
 from gma.conventions import ORTHO9, VOIGT_INDEX
 from gma.fit import PARAM_NAMES, fit
 from gma.probes import stiffness_from_probes
+from gma import yade_process
 
 REPO = Path(__file__).resolve().parent.parent
-PROBE_SCRIPT = REPO / "yade_scripts" / "probe.py"
 REFERENCE_TOLERANCE = 1e-11
 C_FLOOR = 1e-3
 TIE = 0.15
@@ -201,12 +201,12 @@ def reference(scene, positions, eps33: float, log=print) -> dict:
     the Hessian tangent.  Returns C (6, 6) Pa, params, displacement (max over the
     load-bearing network, in R), energy change (relative), seconds, flags."""
     from gma.pma import kernel
-    from gma.pma.driver import compaction_die
+    from gma.pma.driver import scene_die
     from gma.pma.system import System
 
     t0 = time.perf_counter()
     law = kernel.Law.from_scene(scene)
-    A, c, pts, nrm = compaction_die(scene.box0, eps33)
+    A, c, pts, nrm = scene_die(scene, eps33)
     R = scene.particles.radius
     system = System(np.full(len(positions), R), law, pts, nrm, c)
     x0 = np.asarray(positions, dtype=float)
@@ -266,13 +266,13 @@ def yade_baseline(scene) -> dict:
             "threads": 1}
 
 
-def yade_command(scene_path, state, out, setting) -> list[str]:
-    cmd = ["yade", f"-j{int(setting['threads'])}", "-n", "-x", str(PROBE_SCRIPT),
-           "--scene", str(scene_path), "--state", str(state), "--out", str(out),
-           "--magnitudes", repr(float(setting["magnitude"])), "--scheme", setting["scheme"],
-           "--quiet", "--yade", f"tolerance={float(setting['tolerance'])!r}",
-           "--yade", f"damping={float(setting['damping'])!r}"]
-    return cmd
+def yade_probe_command(scene_path, state, out, setting) -> list[str]:
+    """probe.py on one checkpoint with one setting's magnitude, scheme, tolerance, damping."""
+    args = ["--scene", scene_path, "--state", state, "--out", out,
+            "--magnitudes", repr(float(setting["magnitude"])), "--scheme", setting["scheme"],
+            "--quiet", "--yade", f"tolerance={float(setting['tolerance'])!r}",
+            "--yade", f"damping={float(setting['damping'])!r}"]
+    return yade_process.yade_command(yade_process.PROBE, args, threads=int(setting["threads"]))
 
 
 def run_yade(scene_path, state, out: Path, setting, fresh: bool = False) -> tuple[dict, bool]:
@@ -285,7 +285,7 @@ def run_yade(scene_path, state, out: Path, setting, fresh: bool = False) -> tupl
         except (OSError, ValueError):
             pass
     env = dict(os.environ, OMP_NUM_THREADS=str(int(setting["threads"])))
-    cmd = yade_command(scene_path, state, out, setting)
+    cmd = yade_probe_command(scene_path, state, out, setting)
     t0 = time.time()
     r = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, env=env)
     if r.returncode != 0 or not out.exists():
@@ -319,13 +319,13 @@ class PmaPoint:
 
     def __init__(self, scene, record_dir: Path, step: int, eps33: float):
         from gma.pma import kernel
-        from gma.pma.driver import compaction_die, load_checkpoint
+        from gma.pma.driver import load_checkpoint, scene_die
         from gma.pma.system import System
 
         self.scene, self.step, self.eps33 = scene, step, eps33
         self.x = load_checkpoint(record_dir / "state" / f"step_{step:04d}.npz")
         self.law = kernel.Law.from_scene(scene)
-        self.A, self.c, pts, nrm = compaction_die(scene.box0, eps33)
+        self.A, self.c, pts, nrm = scene_die(scene, eps33)
         self.system = System(np.full(len(self.x), scene.particles.radius), self.law, pts, nrm,
                              self.c)
         self.V = geometry.volume(self.A)
