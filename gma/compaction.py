@@ -82,11 +82,14 @@ class LoadingPath:
         self.box0 = tuple(float(v) for v in scene.box0)
         self.eps33 = list(scene.compaction_steps())
         self.probe_steps = list(scene.probe_steps())
+        self.lateral_ratio = float(scene.loading.lateral_ratio)
+        self.container = scene.loading.container
 
     def box(self, eps33: float) -> Box:
-        """The die at nominal axial strain eps33: bottom fixed, top moved down, lateral walls
-        fixed (gma.geometry.compaction_box)."""
-        A, c = geometry.compaction_box(self.box0, eps33)
+        """The box at nominal axial strain eps33 on the axisymmetric path of the scene's
+        lateral ratio (gma.geometry.compaction_box: r = 0 the die, bottom fixed, top moved
+        down, lateral walls fixed).  In a periodic container it is the cell (A its matrix)."""
+        A, c = geometry.compaction_box(self.box0, eps33, self.lateral_ratio)
         return Box(A, c)
 
     def box_of_step(self, step: int) -> Box:

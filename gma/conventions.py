@@ -57,6 +57,13 @@ VOIGT_INDEX = {"C11": (0, 0), "C22": (1, 1), "C33": (2, 2), "C44": (3, 3), "C55"
                "C66": (5, 5), "C12": (0, 1), "C13": (0, 2), "C23": (1, 2)}
 
 EFFECTS = ("hertz_normal_contact", "rigid_frictionless_walls")
+#: the effects simulated per container (scene ``loading.container``)
+CONTAINER_EFFECTS = {"walls": EFFECTS, "periodic": ("hertz_normal_contact", "periodic_cell")}
+
+
+def effects_of(scene) -> tuple[str, ...]:
+    """meta.json's effects of a scene: Hertz contacts and the container's boundary."""
+    return CONTAINER_EFFECTS[getattr(scene.loading, "container", "walls")]
 
 WALL_NAMES = ("x-", "x+", "y-", "y+", "z-", "z+")
 N_WALLS = 6

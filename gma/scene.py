@@ -170,6 +170,18 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "probe_eps33": Field(list, REQUIRED,
                              "eps33 values of the probe points (each is rounded to the nearest "
                              "compaction step).", _strictly_increasing_strains),
+        "lateral_ratio": Field(float, 0.0,
+                               "Axisymmetric strain path about axis 3: r = eps11/eps33 = "
+                               "eps22/eps33 (nominal strains). 0: the die (lateral walls fixed); "
+                               "1: isotropic compression; -0.5: isochoric to first order. With "
+                               "walls the lateral walls move; in a periodic cell the cell does.",
+                               _between(-1.0, 1.0)),
+        "container": Field(str, "walls",
+                           "'walls': the box of six frictionless rigid walls (the paper's die); "
+                           "'periodic': a deformable periodic cell of the same size, no walls "
+                           "(the same particles, density and strain path; gma.pma only, with pma.probes = "
+                           "'hessian': YADE refuses it).",
+                           _one_of(("walls", "periodic"))),
     },
     "probes": {
         "set": Field(str, "paper9",

@@ -56,11 +56,25 @@ def compare_table(expected: Path, got: Path) -> list[str]:
     return out
 
 
+def _scene_settings(meta: dict):
+    """The stored scene's settings that differ from the defaults (what its hash covers): a
+    key the schema gained since, at its default, is the same scene."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+    from gma import scene as scene_mod
+    return scene_mod.from_dict(meta["scene"]).explicit_dict()
+
+
 def compare_meta(expected: Path, got: Path) -> list[str]:
     m1 = json.loads(expected.read_text())
     m2 = json.loads(got.read_text())
-    return [f"meta.json {key}: expected {m1.get(key)!r}, found {m2.get(key)!r}"
-            for key in sorted((set(m1) | set(m2)) - TIME_FIELDS) if m1.get(key) != m2.get(key)]
+    out = [f"meta.json {key}: expected {m1.get(key)!r}, found {m2.get(key)!r}"
+           for key in sorted((set(m1) | set(m2)) - TIME_FIELDS - {"scene"})
+           if m1.get(key) != m2.get(key)]
+    if "scene" in m1 or "scene" in m2:
+        s1, s2 = _scene_settings(m1), _scene_settings(m2)
+        if s1 != s2:
+            out.append(f"meta.json scene: expected settings {s1!r}, found {s2!r}")
+    return out
 
 
 def compare_records(expected_dir, run_dir) -> list[str]:

@@ -476,6 +476,16 @@ def map_to_die(A_prev, c_prev, x, A, c):
     return x2 + (c - c_prev)
 
 
+def make_engine(scene, radii, verbose: bool = False, executor=None):
+    """The gma.pma engine of the scene's container: PmaEngine between walls, PmaPeriodicEngine
+    in a periodic cell (which refuses, naming the key, what it does not simulate)."""
+    if scene.loading.container == "periodic":
+        from gma.pma.periodic_engine import PeriodicOptions, PmaPeriodicEngine
+        return PmaPeriodicEngine(scene, radii, PeriodicOptions(verbose=verbose, executor=executor))
+    from gma.pma.engine import PmaEngine, PmaOptions
+    return PmaEngine(scene, radii, PmaOptions(verbose=verbose, executor=executor))
+
+
 def compact(scene, packing_path, out_dir, resume: bool = True, verbose: bool = False,
             log=None, stop_after: int | None = None, executor=None) -> Path:
     """Run (or resume) the compaction of ``scene`` (Scene or path) with gma.pma: the driver
@@ -486,12 +496,11 @@ def compact(scene, packing_path, out_dir, resume: bool = True, verbose: bool = F
     probe relaxations (relax_probes; default serial, here); ``verbose``: a line per probe.
     """
     from gma import compaction, scene as scene_mod
-    from gma.pma.engine import PmaEngine, PmaOptions
 
     if not hasattr(scene, "pma"):
         scene = scene_mod.load(scene)
     packing = validate_packing(packing_path, scene)
-    engine = PmaEngine(scene, packing.radii, PmaOptions(verbose=verbose, executor=executor))
+    engine = make_engine(scene, packing.radii, verbose=verbose, executor=executor)
     options = compaction.CompactionOptions(resume=resume, stop_after=stop_after,
                                            log=log or compaction.print_line)
     return compaction.compact(engine, scene, packing, out_dir, options)

@@ -1,0 +1,191 @@
+"""Axisymmetric strain paths (loading.lateral_ratio) and the periodic container
+(loading.container = "periodic") in gma.pma, and the state-function analysis over paths."""
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from gma import scene as scene_mod
+from gma.compaction import loading_path
+from gma.packing import packing_for_scene
+from gma.pma import driver
+
+from conftest import REPO, SCENES, require_yade
+
+TINY_PROBES = [0.18, 0.21, 0.24, 0.27, 0.30]     # eps33 of the die (r = 0)
+
+
+def _same_density_strain(e0: float, r: float) -> float:
+    """eps33 on the path r at which the volume is the die's at eps33 = e0 (bisection)."""
+    lo, hi = 0.0, e0
+    target = 1.0 - e0
+    for _ in range(80):
+        mid = 0.5 * (lo + hi)
+        if (1 - r * mid) ** 2 * (1 - mid) > target:
+            lo = mid
+        else:
+            hi = mid
+    return round(0.5 * (lo + hi), 4)
+
+
+def path_scene(r: float, container: str = "walls", name: str | None = None):
+    base = scene_mod.load(SCENES / "tiny.toml")
+    probes = [_same_density_strain(e, r) for e in TINY_PROBES]
+    inc = round(probes[-1] / 30, 4)
+    return base.with_changes(
+        scene={"name": name or f"tiny-r{r:g}-{container}"},
+        loading={"lateral_ratio": r, "container": container, "final_eps33": probes[-1],
+                 "increment": inc, "probe_eps33": probes},
+        pma={"probes": "hessian"})
+
+
+def _make(root, sc, pk):
+    d = root / "runs" / sc.name / "pma"
+    driver.compact(sc, pk, d, log=lambda line: None)
+    fit = subprocess.run([sys.executable, "-m", "gma", "fit", str(d)], cwd=REPO,
+                         capture_output=True, text=True)
+    assert fit.returncode == 0, fit.stderr[-2000:]
+    return d
+
+
+@pytest.fixture(scope="module")
+def records(tmp_path_factory):
+    """pma records (exact tangent) of tiny on r = 0, 0.5, 1 with walls and r = 0 periodic, from
+    one packing: <root>/runs/<name>/pma/ with fit.csv."""
+    root = tmp_path_factory.mktemp("paths")
+    pk = root / "packing.npz"
+    packing_for_scene(scene_mod.load(SCENES / "tiny.toml")).save(pk)
+    return root, {(r, c): _make(root, path_scene(r, c), pk)
+                  for r, c in ((0.0, "walls"), (0.5, "walls"), (1.0, "walls"), (0.0, "periodic"))}
+
+
+ISO_N = 500     # at 150 spheres the sample noise of C is as large as the die's anisotropy
+
+
+@pytest.fixture(scope="module")
+def iso_records(tmp_path_factory):
+    """500 spheres (seed 1): r = 1 in both containers and the die, the same densities."""
+    root = tmp_path_factory.mktemp("iso")
+    out = {}
+    for r, c in ((1.0, "periodic"), (1.0, "walls"), (0.0, "walls")):
+        sc = path_scene(r, c, name=f"iso-r{r:g}-{c}").with_changes(particles={"count": ISO_N})
+        pk = root / "packing.npz"
+        if not pk.exists():
+            packing_for_scene(sc).save(pk)
+        out[(r, c)] = _make(root, sc, pk)
+    return out
+
+
+def test_lateral_ratio_zero_in_walls_is_the_die_scene():
+    base = scene_mod.load(SCENES / "tiny.toml")
+    explicit = base.with_changes(loading={"lateral_ratio": 0.0, "container": "walls"})
+    assert explicit.hash == base.hash          # the same record, not a new experiment
+    a, b = loading_path(base), loading_path(explicit)
+    for e in (0.0, 0.1, 0.3):
+        np.testing.assert_array_equal(a.box(e).A, b.box(e).A)
+    r1 = loading_path(base.with_changes(loading={"lateral_ratio": 1.0}))
+    np.testing.assert_allclose(np.diag(r1.box(0.1).A), np.array(base.box0) * 0.9, rtol=1e-15)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("container", ["walls", "periodic"])
+def test_isotropic_path_keeps_C11_equal_C33_within_the_symmetry_defect(iso_records, container):
+    """On r = 1 the packing stays isotropic: C33 - (C11 + C22)/2 is sample noise, of the size
+    the record's own transverse-isotropy defect estimates (fit.csv sd_C, uncertainty_source
+    symmetry_defect).  That estimate is off the seed sd by a factor 0.7-2.0 (docs/statistics.md),
+    so the rms z over the probe points may reach 2 under isotropy; 2.5 is the bound.  Measured
+    at 500 spheres, seeds 1-3: rms z 0.23-1.59 on r = 1."""
+    fit = pd.read_csv(iso_records[(1.0, container)] / "fit.csv")
+    assert len(fit) == len(TINY_PROBES) and (fit["uncertainty_source"] == "symmetry_defect").all()
+    d = fit["C33"] - 0.5 * (fit["C11"] + fit["C22"])
+    sd = np.sqrt(fit["sd_C33"] ** 2 + 0.25 * (fit["sd_C11"] ** 2 + fit["sd_C22"] ** 2))
+    z = (d / sd).to_numpy()
+    assert float(np.sqrt(np.mean(z ** 2))) <= 2.5, z
+
+
+@pytest.mark.slow
+def test_the_lateral_ratio_reaches_the_box_and_the_stress(iso_records):
+    """The recorded box follows the path, and the stress is isotropic on r = 1 (sigma11/sigma33
+    0.96-1.10 measured at 500 spheres, seeds 1-3) where the die's lateral stress ratio is
+    0.80-0.87."""
+    for (r, c), run in iso_records.items():
+        steps = pd.read_csv(run / "steps.csv")
+        s0 = steps.iloc[0]
+        for _, row in steps.iterrows():
+            lat = 1 - r * row["eps33"]
+            assert row["lx"] == pytest.approx(s0["lx"] * lat, rel=1e-12)
+            assert row["ly"] == pytest.approx(s0["ly"] * lat, rel=1e-12)
+            assert row["lz"] == pytest.approx(s0["lz"] * (1 - row["eps33"]), rel=1e-12)
+        last = steps.iloc[-1]
+        k1, k2 = last["sigma11"] / last["sigma33"], last["sigma22"] / last["sigma33"]
+        if r == 1.0:
+            assert 0.85 < k1 < 1.15 and 0.85 < k2 < 1.15, (c, k1, k2)
+        else:
+            assert k1 < 0.92 and k2 < 0.92, (c, k1, k2)
+
+
+def test_periodic_record_names_its_container_and_has_no_wall(records):
+    import json
+    _, d = records
+    for r in (0.0,):
+        run = d[(r, "periodic")]
+        meta = json.loads((run / "meta.json").read_text())
+        assert meta["effects"] == ["hertz_normal_contact", "periodic_cell"]
+        assert meta["container"] == "periodic"
+        assert meta["scene"]["loading"]["container"] == "periodic"
+        assert "periodic_exact_tangent" in meta["engines_used"]
+        steps = pd.read_csv(run / "steps.csv")
+        assert (steps["n_wall_contacts"] == 0).all()
+        assert set(steps["state"]) <= {"unjammed", "jammed"}      # every step classified
+        last = steps.iloc[-1]
+        with np.load(run / "contacts" / f"step_{int(last['step']):04d}.npz") as z:
+            assert not z["is_wall"].any()
+            np.testing.assert_array_equal(np.diag(z["cell"]), [last["lx"], last["ly"], last["lz"]])
+            C = z["C_hessian"]
+        assert np.all(np.linalg.eigvalsh(0.5 * (C + C.T)) > 0)    # a stable packing at the end
+        walled = json.loads((d[(r, "walls")] / "meta.json").read_text())
+        assert walled["effects"] == ["hertz_normal_contact", "rigid_frictionless_walls"]
+
+
+def test_periodic_engine_refuses_what_it_does_not_simulate(tmp_path):
+    sc = path_scene(0.0, "periodic").with_changes(pma={"probes": "relax"})
+    with pytest.raises(ValueError, match=r"pma.probes = 'relax'.*hessian"):
+        driver.make_engine(sc, np.full(sc.particles.count, sc.particles.radius))
+
+
+@pytest.mark.yade
+def test_yade_refuses_a_periodic_scene_before_simulating(tmp_path):
+    require_yade()
+    sc = path_scene(0.0, "periodic")
+    sp = tmp_path / "per.toml"
+    sp.write_text(scene_mod.to_toml(sc))
+    pk = tmp_path / "packing.npz"
+    packing_for_scene(sc).save(pk)
+    r = subprocess.run(["yade", "-n", "-x", "-j1", str(REPO / "yade_scripts" / "compact.py"),
+                        "--scene", str(sp), "--packing", str(pk), "--out", str(tmp_path / "out"),
+                        "--threads", "1"], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stdout[-2000:] + r.stderr[-2000:]
+    assert "loading.container = 'periodic'" in r.stderr and "nothing was simulated" in r.stderr
+    assert not (tmp_path / "out" / "steps.csv").exists()
+
+
+def test_paths_report_over_three_paths(records, tmp_path):
+    root, d = records
+    names = [d[(r, "walls")].parent.name for r in (0.0, 0.5, 1.0)]
+    r = subprocess.run([sys.executable, "-m", "analysis", "paths", *names, "--runs",
+                        str(root / "runs"), "--out", str(tmp_path), "--name", "tiny-paths"],
+                       cwd=REPO, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    md = (tmp_path / "tiny-paths" / "paths.md").read_text()
+    assert "r = 0.5" in md and "## Out-of-sample prediction" in md
+    col = pd.read_csv(tmp_path / "tiny-paths" / "paths_collapse.csv")
+    assert set(col["param"]) == {"Kn", "Ks", "a20", "a40", "a20p"}
+    assert (col["pooled_rms"] > 0).all() and np.isfinite(col["ratio"]).all()
+    pred = pd.read_csv(tmp_path / "tiny-paths" / "paths_prediction.csv")
+    assert list(pred["path"]) == names
+    for f in ("paths_collapse.png", "paths_prediction.png"):
+        assert (tmp_path / "tiny-paths" / f).stat().st_size > 10_000
