@@ -29,7 +29,8 @@ import numpy as np
 from gma import geometry
 from gma.compaction import Box, ProbePoint, Relaxed
 from gma.conventions import effects_of
-from gma.pma import driver, kernel, minimize
+from gma.pma import driver, minimize
+from gma.pma.engine import PmaEngine
 from gma.pma.periodic import COMPILED, PeriodicSystem
 
 
@@ -56,27 +57,14 @@ def check_supported(scene) -> None:
             f"slide along; its shear is the cell's ('tilt')")
 
 
-class PmaPeriodicEngine:
-    """gma.compaction.Engine for gma.pma in a periodic cell."""
-
-    name = driver.ENGINE
-    checkpoint_suffix = ".npz"
-    keeps_every_checkpoint = True
-    iteration_unit = "it"
+class PmaPeriodicEngine(PmaEngine):
+    """gma.compaction.Engine for gma.pma in a periodic cell: PmaEngine's record, checkpoints
+    and step columns; its own cell, relaxation, measurement and tangent."""
 
     def __init__(self, scene, radii, options: PeriodicOptions | None = None):
         check_supported(scene)
-        self.scene = scene
-        self.radii = np.asarray(radii, dtype=float)
-        self.options = options or PeriodicOptions()
-        self.law = kernel.Law.from_scene(scene)
+        super().__init__(scene, radii, options or PeriodicOptions())
         self.system: PeriodicSystem | None = None
-        self.x = None
-        self.box: Box | None = None
-        self.tangents = None
-        self.last = None
-
-    # --- the run's record ---
 
     def identity(self) -> dict:
         backend = "compiled" if COMPILED else "numpy"
@@ -86,18 +74,8 @@ class PmaPeriodicEngine:
         return {"engine_version": driver.ENGINE_VERSION, "effects": effects_of(self.scene),
                 "engines_used": used}
 
-    def attach(self, writer) -> None:
-        self.tangents = driver.TangentTable(writer.run_dir / "tangent.csv",
-                                            writer.completed_steps())
-
     def run_meta(self) -> dict:
         return {"container": "periodic"}
-
-    def final_meta(self, steps, timings) -> dict:
-        return {}
-
-    def counters(self) -> dict:
-        return {}
 
     # --- state ---
 
@@ -108,20 +86,9 @@ class PmaPeriodicEngine:
             self.system.set_cell(box.A)
         self.box = box
 
-    def build(self, positions, box: Box) -> None:
-        self.x = np.array(positions, dtype=float)
-        self._set_box(box)
-
     def impose_box(self, box: Box) -> None:
         F = box.A @ np.linalg.inv(self.box.A)
         self.x = box.c + (self.x - self.box.c) @ F.T
-        self._set_box(box)
-
-    def save_checkpoint(self, path, step: int, eps33: float) -> None:
-        driver.save_checkpoint(path, self.x, step, eps33)
-
-    def load_checkpoint(self, path, box: Box) -> None:
-        self.x = driver.load_checkpoint(path)
         self._set_box(box)
 
     # --- relaxation and measurement ---
@@ -144,9 +111,6 @@ class PmaPeriodicEngine:
                         cell=box.A, volume=box.volume, energy=m["energy"], sigma=m["sigma"])
         return Relaxed(quantities, contacts, state, 0), m
 
-    def measure(self) -> Relaxed:
-        return self._measure()[0]
-
     def relax(self, where: str, recorded: bool, log) -> Relaxed:
         sc = self.scene.pma
         fou = sc.first_order_until
@@ -162,12 +126,6 @@ class PmaPeriodicEngine:
         relaxed.iterations = r.iterations
         self.last = (r, m, relaxed.state)
         return relaxed
-
-    def step_columns(self, probe_seconds: float) -> dict:
-        r, m, _ = self.last
-        return {"factorizations": r.factorizations,
-                "first_order_evaluations": r.fallback_iterations,
-                "max_overlap": m["max_overlap"] / self.system.radius}
 
     # --- probes ---
 
