@@ -61,6 +61,22 @@ def _paths(args) -> int:
     return 0
 
 
+def _paths_study(args) -> int:
+    from analysis.paths import write_study
+    from gma.statefunctions import StateFunctionError
+    try:
+        res = write_study(args.scene, [float(v) for v in args.ratios.split()],
+                          args.containers.split(), [int(v) for v in args.sizes.split()],
+                          args.runs, args.out, args.engine)
+    except (StateFunctionError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(res["md"])
+    for m in res["missing"]:
+        print(f"missing: {m}")
+    return 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m analysis", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -87,6 +103,16 @@ def main(argv=None) -> int:
     p.add_argument("--engine", default="pma", choices=("pma", "yade"))
     p.add_argument("--name", default=None, help="report name (default: the runs joined by '+')")
     p.set_defaults(func=_paths)
+    p = sub.add_parser("paths-study", help="the members of gma.paths (make paths): paths, "
+                       "boundary effect, state functions: reports/<scene>-paths/paths.md")
+    p.add_argument("scene")
+    p.add_argument("--ratios", default="0 0.5 1")
+    p.add_argument("--containers", default="walls periodic")
+    p.add_argument("--sizes", default="")
+    p.add_argument("--runs", default="runs")
+    p.add_argument("--out", default="reports")
+    p.add_argument("--engine", default="pma", choices=("pma", "yade"))
+    p.set_defaults(func=_paths_study)
     args = parser.parse_args(argv)
     from gma.record import RecordError
     from gma.scene import SceneError

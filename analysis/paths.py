@@ -189,3 +189,134 @@ def _fig_prediction(preds, path: Path) -> None:
     ax.set_title("C predicted out of sample from the other paths' state functions")
     ax.legend(fontsize=7)
     save_figure(fig, path)
+
+
+# --------------------------------------------------------------------------
+# the study of gma.paths: paths, boundary effect, state functions, prediction
+
+BOUNDARY_QUANTITIES = ("C11", "C33", "C13", "C44", "C66", "C12", "Kn", "Ks", "a20", "a40", "a20p")
+
+
+def boundary_table(walls: sf.PathTable, periodic: sf.PathTable) -> pd.DataFrame:
+    """Per probe point (the same volumes: gma.paths), walls against periodic: the relative
+    difference (walls - periodic) / |periodic| of the C components and of Kn, Ks, and the
+    difference of the fabric parameters."""
+    n = min(len(walls), len(periodic))
+    rows = []
+    for i in range(n):
+        row = {"point": i, "eps33": float(walls.eps33[i])}
+        for q in BOUNDARY_QUANTITIES:
+            if q in ORTHO9:
+                j = ORTHO9.index(q)
+                a, b = walls.C[i, j], periodic.C[i, j]
+                row[q] = (a - b) / abs(b) if b else math.nan
+            elif q in sf.STIFFNESS_PARAMS:
+                a, b = walls.params[q][i], periodic.params[q][i]
+                row[q] = (a - b) / abs(b) if b else math.nan
+            else:
+                row[q] = walls.params[q][i] - periodic.params[q][i]
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def boundary_decay(by_size: dict) -> dict:
+    """{N: median over points of max |relative C difference| of the normal components} and the
+    size at which a N^(-1/3) law (surface over volume) fitted to them reaches 5 %."""
+    med = {}
+    for n, tab in sorted(by_size.items()):
+        normal = tab[["C11", "C33", "C13", "C12"]].abs().max(axis=1)
+        med[n] = float(normal.median())
+    out = {"median_normal": med}
+    ns = np.array([n for n, v in med.items() if v > 0])
+    if len(ns) >= 2:
+        vs = np.array([med[n] for n in ns])
+        b, a = np.polyfit(np.log(ns), np.log(vs), 1)          # log v = a + b log N
+        out["exponent"] = float(b)
+        amp = float(np.exp(np.mean(np.log(vs) + np.log(ns) / 3.0)))   # v = amp N^-1/3
+        out["n_for_5pct_third_law"] = float((amp / 0.05) ** 3)
+    return out
+
+
+def write_study(scene: str, ratios, containers, sizes=(), runs="runs", out="reports",
+                engine="pma") -> dict:
+    """reports/<scene>-paths/paths.md: the members of gma.paths (paths, boundary effect, state
+    functions, prediction) with their figures and tables."""
+    from gma import paths as paths_mod
+    from gma import scene as scene_mod
+    base = scene_mod.load(scene_mod.resolve(scene, Path(__file__).resolve().parent.parent / "scenes"))
+    name = f"{scene}-paths"
+    odir = Path(out) / name
+    odir.mkdir(parents=True, exist_ok=True)
+    found, missing = {}, []
+    for mname, sc in paths_mod.members(base, ratios, containers, sizes, None):
+        key = (sc.loading.lateral_ratio, sc.loading.container, sc.particles.count)
+        try:
+            found[key] = path_table(Path(runs) / mname / engine, engine, mname)
+        except PathDataError as exc:
+            missing.append(f"{mname}: {exc}")
+    lines = [f"# Beyond the die: {scene} on {len(set(k[0] for k in found))} strain paths, "
+             f"{', '.join(sorted(set(k[1] for k in found)))} ({engine})", ""]
+    if missing:
+        lines += ["Members without a record (run `make paths SCENE=" + scene + "`):", ""]
+        lines += [f"- {m}" for m in missing] + [""]
+    N0 = base.particles.count
+    res = {"md": odir / "paths.md", "missing": missing}
+    # paths: the stress ratio and the stiffness along each path
+    lines += ["## Paths", "", "| path | container | points | eps33 range | sigma11/sigma33 "
+              "(last) | C33/C11 (last) |", "|---|---|---|---|---|---|"]
+    for (r, c, n), t in sorted(found.items()):
+        if n != N0:
+            continue
+        st = load_engine(Path(runs) / t.name / engine, engine).record.steps.iloc[-1]
+        j11, j33 = ORTHO9.index("C11"), ORTHO9.index("C33")
+        lines.append(f"| r = {r:g} | {c} | {len(t)} | {t.eps33.min():.3f} .. {t.eps33.max():.3f} "
+                     f"| {st['sigma11'] / st['sigma33']:.3f} | {t.C[-1, j33] / t.C[-1, j11]:.3f} |")
+    # boundary effect
+    pairs = {r: (found[(r, "walls", N0)], found[(r, "periodic", N0)])
+             for r in ratios if (r, "walls", N0) in found and (r, "periodic", N0) in found}
+    if pairs:
+        lines += ["", "## Boundary effect: walls against a periodic cell", "",
+                  "At the same volumes and strain path, (walls - periodic) / |periodic| of C and "
+                  "Kn, Ks (the fabric parameters: walls - periodic), median over the probe points "
+                  "(each point's values in paths_boundary.csv):", "",
+                  "| path | " + " | ".join(BOUNDARY_QUANTITIES) + " |",
+                  "|---|" + "---|" * len(BOUNDARY_QUANTITIES)]
+        frames = []
+        for r, (w, p) in pairs.items():
+            bt = boundary_table(w, p).assign(lateral_ratio=r, count=N0)
+            frames.append(bt)
+            cells = [(f"{100 * bt[q].median():+.1f} %" if q in ORTHO9 or q in sf.STIFFNESS_PARAMS
+                      else f"{bt[q].median():+.3f}") for q in BOUNDARY_QUANTITIES]
+            lines.append(f"| r = {r:g} | " + " | ".join(cells) + " |")
+        by_size = {N0: frames[[r for r in pairs].index(0.0)]} if 0.0 in pairs else {}
+        for n in sizes:
+            if (0.0, "walls", n) in found and (0.0, "periodic", n) in found and n != N0:
+                bt = boundary_table(found[(0.0, "walls", n)], found[(0.0, "periodic", n)])
+                frames.append(bt.assign(lateral_ratio=0.0, count=n))
+                by_size[n] = bt
+        pd.concat(frames, ignore_index=True).to_csv(odir / "paths_boundary.csv", index=False)
+        if len(by_size) >= 2:
+            dec = boundary_decay(by_size)
+            lines += ["", "The die's boundary effect against the sphere count (median over the "
+                      "probe points of the largest |relative difference| of C11, C33, C13, C12):", "",
+                      "| N | boundary effect |", "|---|---|"]
+            lines += [f"| {n} | {100 * v:.1f} % |" for n, v in dec["median_normal"].items()]
+            if "exponent" in dec:
+                lines += ["", f"Fitted exponent of N: {dec['exponent']:.2f} (a surface effect "
+                          f"is -1/3); on the N^(-1/3) law the walled die's C is within 5 % of the "
+                          f"periodic one from N = {dec['n_for_5pct_third_law']:.0f} spheres. One "
+                          f"packing per size: the seed spread (make ensemble) is the yardstick."]
+            res["decay"] = dec
+        res["boundary"] = pairs
+    # state functions and prediction, per container
+    for c in containers:
+        tabs = [found[(r, c, N0)] for r in ratios if (r, c, N0) in found]
+        if len(tabs) < 2:
+            continue
+        sub = write_paths_report([t.name for t in tabs], runs, out, engine, name=f"{name}/{c}")
+        lines += ["", f"## State functions and prediction ({c})", "",
+                  f"[{c}/paths.md]({c}/paths.md): "]
+        lines += (sub["md"].read_text().split("\n", 2)[2]).replace("](paths_", f"]({c}/paths_").split("\n")
+        res[c] = sub
+    res["md"].write_text("\n".join(lines) + "\n")
+    return res
