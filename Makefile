@@ -20,7 +20,7 @@ YADE    := yade
 VENV_STAMP := .venv/.installed
 YADE_STAMP := .venv/.yade-checked
 
-.PHONY: help setup setup-python setup-yade setup-browser packing compact fit report report-only shear-modes study bench docs variation jamming jamming-periodic reference \
+.PHONY: help setup setup-python setup-yade setup-browser packing compact fit report report-only shear-modes study bench docs variation jamming jamming-periodic paths reference \
         ensemble test test-fast clean clean-runs
 .DELETE_ON_ERROR:
 
@@ -35,6 +35,7 @@ help:
 	@echo "make variation [SCENE=demo]         sources of variation: seeds, 1e-9 R path, minimisers"
 	@echo "make jamming [SCENE=demo] [ENGINE=pma|yade]  the jamming point of the run (bisection)"
 	@echo "make jamming-periodic                 periodic jamming against the literature (docs/jamming.md)"
+	@echo "make paths [SCENE=small] [RATIOS=\"0 0.5 1\"] [CONTAINERS=\"walls periodic\"] [SIZES=\"500 2000\"]  other strain paths, the periodic cell, state functions"
 	@echo "make bench [BENCH=quick]             speed figures (printed and runs/bench/bench.csv)"
 	@echo "make docs                            docs/performance.md's tables from the existing CSVs"
 	@echo "make test                            the whole test suite (what CI runs)"
@@ -179,6 +180,19 @@ ensemble: | $(VENV_STAMP)
 	  $(if $(PMA_PROBES),--pma-probes $(PMA_PROBES)) --runs runs
 	$(PYTHON) -m analysis sizes $(SCENE) --engine $(ENSEMBLE_ENGINE)
 	$(PYTHON) -m analysis report $(SCENE) --runs runs --out reports
+
+# Beyond the die (gma.paths): the scene on the axisymmetric paths RATIOS (r = deps11/deps33) in
+# each of CONTAINERS, at the base scene's volumes, and the die's walls/periodic pair at SIZES;
+# members runs/<scene>-r<r>-<container>[-n<N>]/, exact tangent only (PMA_PROBES=relax for the
+# relaxed probes between walls); reports/<scene>-paths/paths.md (paths, boundary effect, state
+# functions, the out-of-sample prediction).
+RATIOS ?= 0 0.5 1
+CONTAINERS ?= walls periodic
+paths: | $(VENV_STAMP)
+	OMP_NUM_THREADS=1 $(PYTHON) -m gma.paths $(SCENE) --ratios "$(RATIOS)" --containers "$(CONTAINERS)" \
+	  --sizes "$(SIZES)" $(if $(PMA_PROBES),--pma-probes $(PMA_PROBES)) --runs runs
+	$(PYTHON) -m analysis paths-study $(SCENE) --ratios "$(RATIOS)" --containers "$(CONTAINERS)" \
+	  --sizes "$(SIZES)" --runs runs --out reports
 
 # Sources of variation (gma.variation): other seeds, the same packing perturbed by 1e-9 R, and
 # other minimisers (pma: scipy L-BFGS-B, FIRE), VARIATION_N members each; the report's

@@ -244,7 +244,7 @@ def write_study(scene: str, ratios, containers, sizes=(), runs="runs", out="repo
     from gma import paths as paths_mod
     from gma import scene as scene_mod
     base = scene_mod.load(scene_mod.resolve(scene, Path(__file__).resolve().parent.parent / "scenes"))
-    name = f"{scene}-paths"
+    name = f"{base.name}-paths"
     odir = Path(out) / name
     odir.mkdir(parents=True, exist_ok=True)
     found, missing = {}, []

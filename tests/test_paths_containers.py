@@ -12,6 +12,7 @@ import pytest
 from gma import scene as scene_mod
 from gma.compaction import loading_path
 from gma.packing import packing_for_scene
+from gma import paths
 from gma.pma import driver
 
 from conftest import REPO, SCENES, require_yade
@@ -19,28 +20,36 @@ from conftest import REPO, SCENES, require_yade
 TINY_PROBES = [0.18, 0.21, 0.24, 0.27, 0.30]     # eps33 of the die (r = 0)
 
 
-def _same_density_strain(e0: float, r: float) -> float:
-    """eps33 on the path r at which the volume is the die's at eps33 = e0 (bisection)."""
-    lo, hi = 0.0, e0
-    target = 1.0 - e0
-    for _ in range(80):
-        mid = 0.5 * (lo + hi)
-        if (1 - r * mid) ** 2 * (1 - mid) > target:
-            lo = mid
-        else:
-            hi = mid
-    return round(0.5 * (lo + hi), 4)
-
-
-def path_scene(r: float, container: str = "walls", name: str | None = None):
+def tiny_base():
+    """tiny with five probe points (the state functions need four or more per path)."""
     base = scene_mod.load(SCENES / "tiny.toml")
-    probes = [_same_density_strain(e, r) for e in TINY_PROBES]
-    inc = round(probes[-1] / 30, 4)
-    return base.with_changes(
-        scene={"name": name or f"tiny-r{r:g}-{container}"},
-        loading={"lateral_ratio": r, "container": container, "final_eps33": probes[-1],
-                 "increment": inc, "probe_eps33": probes},
-        pma={"probes": "hessian"})
+    return base.with_changes(scene={"name": "tinyp"}, loading={"probe_eps33": TINY_PROBES})
+
+
+def path_scene(r: float, container: str = "walls", count: int | None = None):
+    return paths.member_scene(tiny_base(), r, container, count)
+
+
+def test_same_volume_strain_and_members():
+    for e in (0.0, 0.05, 0.3):
+        assert paths.same_volume_strain(e, 0.0) == pytest.approx(e, abs=1e-6)
+        assert paths.same_volume_strain(e, 1.0) == pytest.approx(1 - (1 - e) ** (1 / 3), abs=1e-6)
+    e = paths.same_volume_strain(0.2, 0.5)
+    assert (1 - 0.5 * e) ** 2 * (1 - e) == pytest.approx(0.8, abs=3e-6)
+    with pytest.raises(ValueError, match="monotonically"):
+        paths.same_volume_strain(0.2, -0.8)
+    base = tiny_base()
+    m = dict(paths.members(base, [0.0, 1.0], ["walls", "periodic"], [300]))
+    assert list(m) == ["tinyp-r0-walls", "tinyp-r0-periodic", "tinyp-r1-walls",
+                       "tinyp-r1-periodic", "tinyp-r0-walls-n300", "tinyp-r0-periodic-n300"]
+    r1 = m["tinyp-r1-periodic"]
+    assert r1.loading.container == "periodic" and r1.pma.probes == "hessian"
+    # the same volumes at the probe points, on as many steps as the base
+    V = lambda sc, e: (1 - sc.loading.lateral_ratio * e) ** 2 * (1 - e)
+    for e0, e1 in zip(base.loading.probe_eps33, r1.loading.probe_eps33):
+        assert V(r1, e1) == pytest.approx(1 - e0, abs=3e-6)
+    assert m["tinyp-r0-walls"].hash != base.hash          # hessian probes: another record
+    assert m["tinyp-r0-walls-n300"].particles.count == 300
 
 
 def _make(root, sc, pk):
@@ -72,7 +81,7 @@ def iso_records(tmp_path_factory):
     root = tmp_path_factory.mktemp("iso")
     out = {}
     for r, c in ((1.0, "periodic"), (1.0, "walls"), (0.0, "walls")):
-        sc = path_scene(r, c, name=f"iso-r{r:g}-{c}").with_changes(particles={"count": ISO_N})
+        sc = path_scene(r, c, ISO_N)
         pk = root / "packing.npz"
         if not pk.exists():
             packing_for_scene(sc).save(pk)
@@ -173,19 +182,30 @@ def test_yade_refuses_a_periodic_scene_before_simulating(tmp_path):
     assert not (tmp_path / "out" / "steps.csv").exists()
 
 
-def test_paths_report_over_three_paths(records, tmp_path):
+def test_paths_study_report(records, tmp_path):
+    """analysis paths-study over the members: paths, boundary effect, state functions and the
+    prediction, with their tables and figures."""
     root, d = records
-    names = [d[(r, "walls")].parent.name for r in (0.0, 0.5, 1.0)]
-    r = subprocess.run([sys.executable, "-m", "analysis", "paths", *names, "--runs",
-                        str(root / "runs"), "--out", str(tmp_path), "--name", "tiny-paths"],
-                       cwd=REPO, capture_output=True, text=True)
+    base = tmp_path / "tinyp.toml"
+    base.write_text(scene_mod.to_toml(tiny_base()))
+    r = subprocess.run([sys.executable, "-m", "analysis", "paths-study", str(base), "--ratios",
+                        "0 0.5 1", "--containers", "walls periodic", "--runs", str(root / "runs"),
+                        "--out", str(tmp_path)], cwd=REPO, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-2000:]
-    md = (tmp_path / "tiny-paths" / "paths.md").read_text()
-    assert "r = 0.5" in md and "## Out-of-sample prediction" in md
-    col = pd.read_csv(tmp_path / "tiny-paths" / "paths_collapse.csv")
+    # the periodic r = 0.5 and r = 1 members were not run: named, not an error
+    assert "missing: tinyp-r0.5-periodic" in r.stdout and "missing: tinyp-r1-periodic" in r.stdout
+    out = tmp_path / "tinyp-paths"
+    md = (out / "paths.md").read_text()
+    for h in ("## Paths", "## Boundary effect", "## State functions and prediction (walls)",
+              "## Out-of-sample prediction"):
+        assert h in md, h
+    assert "State functions and prediction (periodic)" not in md     # one periodic path only
+    bt = pd.read_csv(out / "paths_boundary.csv")
+    assert set(bt["lateral_ratio"]) == {0.0} and len(bt) == len(TINY_PROBES)
+    col = pd.read_csv(out / "walls" / "paths_collapse.csv")
     assert set(col["param"]) == {"Kn", "Ks", "a20", "a40", "a20p"}
     assert (col["pooled_rms"] > 0).all() and np.isfinite(col["ratio"]).all()
-    pred = pd.read_csv(tmp_path / "tiny-paths" / "paths_prediction.csv")
-    assert list(pred["path"]) == names
-    for f in ("paths_collapse.png", "paths_prediction.png"):
-        assert (tmp_path / "tiny-paths" / f).stat().st_size > 10_000
+    pred = pd.read_csv(out / "walls" / "paths_prediction.csv")
+    assert list(pred["path"]) == [f"tinyp-r{r:g}-walls" for r in (0.0, 0.5, 1.0)]
+    for f in ("walls/paths_collapse.png", "walls/paths_prediction.png"):
+        assert (out / f).stat().st_size > 10_000
