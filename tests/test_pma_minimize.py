@@ -216,3 +216,88 @@ def test_stalled_newton_stops_once_the_first_order_budget_is_spent():
     assert all(h[3] == 1.0 for h in r.history)          # full steps: the crawl stop did not fire
     r_long = _newton_with_a_wrong_hessian(20.0, max_crawl=10 ** 6)
     assert r_long.iterations == 200 and not r_long.converged
+
+
+def test_own_dot_product_is_numpys_to_round_off():
+    """minimize's dot products are its own single-threaded loop (not BLAS): the same value as
+    numpy's to round-off, at the paper scale's size and at the edges (empty, one entry, a
+    strided view)."""
+    from gma.pma import minimize as mz
+    rng = np.random.default_rng(3)
+    for n in (0, 1, 7, 22071):
+        a, b = rng.normal(size=n), rng.normal(size=n)
+        ref = float(np.dot(a, b))
+        scale = float(np.abs(a) @ np.abs(b)) or 1.0
+        for dot in (mz._dot, mz._dot_einsum):
+            assert abs(dot(a, b) - ref) <= 1e-13 * scale, (n, dot)
+    a = rng.normal(size=(100, 3))
+    assert mz._dot(a[:, 1], a[:, 2]) == pytest.approx(float(a[:, 1] @ a[:, 2]), rel=1e-13)
+
+
+def _tiny_path(tiny_scene, tiny_packing, eps_to, inc=0.005):
+    """The tiny scene compacted with the driver's relaxation to eps_to: (system, positions,
+    die A, c) of the last state."""
+    sc = tiny_scene
+    x = tiny_packing.positions.copy()
+    Ap, cp, pts, nrm = driver.compaction_die(sc.box0, 0.0)
+    s = System(tiny_packing.radii, kernel.Law.from_scene(sc), pts, nrm, cp)
+    for e in np.arange(inc, eps_to + 1e-9, inc):
+        A, c, pts, nrm = driver.compaction_die(sc.box0, e)
+        x = driver.map_to_die(Ap, cp, x, A, c)
+        s.set_walls(pts, nrm, c)
+        x = driver.relax_increment(s, x, sc).x.reshape(-1, 3)
+        Ap, cp = A, c
+    return s, x, Ap, cp
+
+
+@pytest.mark.parametrize("stall", [50, 200])
+def test_stalled_lbfgs_hands_over_to_newton_just_above_jamming(tiny_scene, tiny_packing, stall):
+    """first_order_stall: the first L-BFGS phase ends once the residual has not fallen tenfold
+    in ``stall`` evaluations, and Newton takes over.  On the tiny scene's increment from
+    eps33 0.04 to 0.045 (just above its jamming point, 0.035-0.04 on this path) it converges
+    to the tolerance, with fewer L-BFGS evaluations than the reference (L-BFGS until
+    first_order_until, then Newton), into the same minimum: the same contacts, the same
+    energy to 1e-9, a positive definite network Hessian (exact tangent without flags)."""
+    sc = tiny_scene
+    s, x, Ap, cp = _tiny_path(sc, tiny_packing, 0.04)
+    A, c, pts, nrm = driver.compaction_die(sc.box0, 0.045)
+    x = driver.map_to_die(Ap, cp, x, A, c)
+    s.set_walls(pts, nrm, c)
+    kw = dict(first_order_until=sc.pma.first_order_until, energy_floor=driver.unjammed_floor(s),
+              first_order_iterations=sc.pma.first_order_iterations)
+    ref = s.relax(x, sc.pma.tolerance, sc.pma.max_iterations, **kw)
+    new = s.relax(x, sc.pma.tolerance, sc.pma.max_iterations, first_order_stall=stall, **kw)
+    for r in (ref, new):
+        assert r.converged and r.residual <= sc.pma.tolerance, r.message
+        assert not r.below_floor
+    assert new.fallback_iterations < ref.fallback_iterations
+    assert new.newton_iterations > ref.newton_iterations      # Newton took over earlier
+    keys = [driver.contact_keys(s.contacts(r.x)) for r in (ref, new)]
+    assert np.array_equal(*keys)
+    assert new.energy == pytest.approx(ref.energy, rel=1e-9)
+    t = s.tangent(new.x.reshape(-1, 3), geometry.volume(A))
+    assert t.flags == [] and t.n_network > 0, t.flags
+
+
+def test_stall_test_leaves_a_converging_lbfgs_alone():
+    """A burst whose residual falls tenfold within every ``stall`` evaluations is not cut:
+    on a well-conditioned quadratic the stalled and the plain call take the same path."""
+    d = np.linspace(1.0, 4.0, 40)
+    target = np.linspace(-1, 1, 40)
+
+    def fun(x):
+        e = x - target
+        return float(0.5 * np.sum(d * e * e)), d * e
+
+    def hess(x, dofs):
+        return sp.diags(d[dofs], format="csc")
+
+    def res(x, g):
+        return float(np.abs(g).max())
+
+    kw = dict(block=1, first_order_until=1e-10, first_order_iterations=500, x_scale=1.0)
+    a = minimize(fun, hess, np.zeros(40), res, 1e-12, **kw)
+    b = minimize(fun, hess, np.zeros(40), res, 1e-12, first_order_stall=20, **kw)
+    assert a.converged and b.converged
+    assert a.fallback_iterations == b.fallback_iterations and a.factorizations == b.factorizations
+    np.testing.assert_array_equal(a.x, b.x)

@@ -36,6 +36,19 @@ the call (not converged), and so do ``max_crawl`` Newton steps that together
 lower the residual less than tenfold: at the paper scale's jamming transition
 500 such Newton steps cost 4 minutes and gained nothing.
 
+``first_order_stall`` (evaluations, 0: off): an L-BFGS burst also ends, and Newton
+takes over, once its residual has not fallen tenfold within that many evaluations
+(_lbfgs_burst's ``stall``): at the jamming transition L-BFGS creeps for a hundred
+thousand evaluations with the residual flat, above first_order_until, before the
+energy crosses the unjammed floor or the residual the hand-over.  Off by default:
+measured (benchmarks/bench_jamming_steps.py, paper scale, the same starts, a loaded
+2-core machine) it wins where L-BFGS creeps towards the floor and loses where the
+increment rearranges the packing, where the Newton steps it starts crawl and
+refactorise: paper step 0.05 (unjammed) 303 s and 163,308 evaluations without,
+99 s (3000) and 139 s (10,000) with; paper step 0.055 64 s converged without, 156 s
+not converged (3000) and 191 s (10,000) with; paper10-seed4 step 0.07 57 s not
+converged at the 20,000 budget without, 300 s and 586 factorisations (3000) with.
+
 Newton step: H p = -g by a sparse Cholesky (gma.pma.linalg: CHOLMOD; a
 breakdown proves H is not positive definite; SuperLU with diagonal pivots
 gives the inertia where that is needed).  Where H is indefinite, ``hess_psd`` is
@@ -199,13 +212,17 @@ def minimize(fun, hess, x0, residual, tol: float, max_iterations: int = 500, spl
              hess_psd=None, retry_true: int = 2, first_order_until=None,
              first_order_iterations: int = 20000, x_scale=None, extrapolate: bool = True, max_extrapolation: float = 3.0,
              max_crawl: int = 20, first_order: str = "lbfgs", lbfgs_memory: int = 10,
-             callback=None, energy_floor=None) -> MinimizeResult:
+             callback=None, energy_floor=None, first_order_stall: int = 0) -> MinimizeResult:
     """Minimise fun from x0 until residual(x, g) <= tol (see the module docstring)."""
     if first_order not in FIRST_ORDER:
         raise ValueError(f"minimize: first_order {first_order!r} is not one of {list(FIRST_ORDER)}")
+    extra = {}
+    if first_order in NEEDS_HESSIAN:
+        extra["hess"] = hess_psd or hess
+    if first_order == "lbfgs" and first_order_stall:
+        extra["stall"] = first_order_stall
     burst = functools.partial(FIRST_ORDER[first_order], memory=lbfgs_memory, block=block,
-                              energy_floor=energy_floor,
-                              **({"hess": hess_psd or hess} if first_order in NEEDS_HESSIAN else {}))
+                              energy_floor=energy_floor, **extra)
     t0 = time.perf_counter()
     x = np.array(x0, dtype=float, copy=True)
     E, g = fun(x)
@@ -277,7 +294,7 @@ def minimize(fun, hess, x0, residual, tol: float, max_iterations: int = 500, spl
             p[solve] = -fac.solve(g[solve])
         else:
             fac = None
-        slope = float(g @ p)
+        slope = _dot(g, p)
         accepted = False
         # no descent direction (an indefinite reused factor, round-off): a failure
         if np.isfinite(slope) and slope < 0:
@@ -318,7 +335,7 @@ def minimize(fun, hess, x0, residual, tol: float, max_iterations: int = 500, spl
             # The minimum along p lies beyond the Newton point (degenerate minima:
             # contacts that should open, E ~ overlap^2.5, Newton only reaches 1/3):
             # one secant step on the directional derivative, kept if lower.
-            s1 = float(gn @ p)
+            s1 = _dot(gn, p)
             if s1 < 0 and np.isfinite(s1):
                 a2 = min(slope / (slope - s1), max_extrapolation)
                 if a2 > 1.05:
@@ -421,7 +438,8 @@ def _scipy_lbfgsb_burst(fun, residual, res: MinimizeResult, tol, iterations, x_r
 
 
 def _lbfgs_burst(fun, residual, res: MinimizeResult, tol, iterations, x_ref, stop=None,
-                 x_scale=None, memory: int = 10, block: int = 3, energy_floor=None):
+                 x_scale=None, memory: int = 10, block: int = 3, energy_floor=None,
+                 stall: int = 0):
     """A burst of L-BFGS from res.x (in place on res), at most ``iterations``
     evaluations, stopped once the residual is below ``stop`` (default tol).
 
@@ -432,6 +450,10 @@ def _lbfgs_burst(fun, residual, res: MinimizeResult, tol, iterations, x_ref, sto
     0.1 ms per correction pair per iteration at 22,000 dofs in its bound
     handling, several times the compiled energy and gradient; this costs a
     few dot products per pair.
+
+    ``stall`` (evaluations, 0: never): the burst also ends when the residual is not below a
+    tenth of what it was ``stall`` evaluations before (L-BFGS creeping through a flat
+    landscape, the jamming transition: Newton takes over).
     """
     stop = tol if stop is None else stop
     scale = float(x_scale) if x_scale else (float(np.max(np.abs(x_ref))) or 1.0)
@@ -445,17 +467,22 @@ def _lbfgs_burst(fun, residual, res: MinimizeResult, tol, iterations, x_ref, sto
     head = 0
     count = 0
     floor = -np.inf if energy_floor is None else energy_floor
+    mark_count, mark_r = 0, r       # the stall test's reference point
     while count < iterations and r > stop and E >= floor:
+        if stall and count - mark_count >= stall:
+            if r > 0.1 * mark_r:
+                break
+            mark_count, mark_r = count, r
         slope = np.nan
         if pairs:
             order = (head - 1 - np.arange(pairs)) % memory    # newest first
             d = _two_loop(g, S, Y, rho, order, block)
-            slope = float(g @ d)
+            slope = _dot(g, d)
         if not (np.isfinite(slope) and slope < 0):
             # no curvature pairs yet, or no descent from them: steepest descent, 1e-3 x_scale
             pairs = 0
             d = -g * (1e-3 * scale / (float(np.max(np.abs(g))) or 1.0))
-            slope = float(g @ d)
+            slope = _dot(g, d)
         alpha = _cap(d, 0.25 * scale, block)
         accepted = False
         while alpha > 1e-10 and count < iterations:
@@ -479,8 +506,8 @@ def _lbfgs_burst(fun, residual, res: MinimizeResult, tol, iterations, x_ref, sto
             continue
         s_new = xn - x
         y_new = gn - g
-        sy = float(s_new @ y_new)
-        if sy > 1e-12 * float(np.sqrt((s_new @ s_new) * (y_new @ y_new))):
+        sy = _dot(s_new, y_new)
+        if sy > 1e-12 * float(np.sqrt(_dot(s_new, s_new) * _dot(y_new, y_new))):
             S[head] = s_new
             Y[head] = y_new
             rho[head] = 1.0 / sy
@@ -561,12 +588,36 @@ def _two_loop_fused(g, S, Y, rho, order, block):
     return q
 
 
+def _dot_loop(a, b):
+    """a . b of two flat float arrays, in one loop (compiled below)."""
+    acc = 0.0
+    for i in range(a.shape[0]):
+        acc += a[i] * b[i]
+    return acc
+
+
+def _dot_einsum(a, b) -> float:
+    """a . b without BLAS (numpy's own einsum loop)."""
+    return float(np.einsum("i,i->", a, b))
+
+
+# Why not ``a @ b``: numpy hands a dot product of this size (22,000 dofs at the paper scale) to
+# its threaded OpenBLAS, whose threads wait for a core that the rest of the machine keeps busy:
+# 9.7 ms a dot product on this 2-core machine at load 4-5 against 8 us with one thread, so the
+# four dot products of an L-BFGS iteration cost 30-50 ms, ten to twenty times the energy,
+# gradient and two-loop recursion together (1,000 L-BFGS evaluations from paper10-seed4's
+# step 0.07: 50.9 s with ``a @ b``, 3.5 s with this loop, one run side by side,
+# ``benchmarks/bench_jamming_steps.py --dot-check 1000``).  The dot products of the
+# minimisers' loops are therefore their own single-threaded loops.  (CHOLMOD's factorisation
+# keeps its threads: 0.32 s against 0.72 s single-threaded on a paper-scale Hessian.)
 try:   # compiled where numba is installed (a pinned dependency): a tenth of the numpy loop's cost
     import numba as _numba
     # fastmath: the reductions vectorise (without it the fused loops are slower than np.dot)
     _two_loop = _numba.njit(cache=True, nogil=True, fastmath=True)(_two_loop_fused)
+    _dot = _numba.njit(cache=True, nogil=True, fastmath=True)(_dot_loop)
 except ImportError:  # pragma: no cover
     _two_loop = _two_loop_py
+    _dot = _dot_einsum
 
 
 def _fire_burst(fun, residual, res: MinimizeResult, tol, iterations, x_ref, stop=None,
@@ -664,7 +715,7 @@ def fire(fun, x0, residual, tol: float, max_iterations: int = 20000, hess=None,
     while r > tol and it < max_iterations and not res.below_floor:
         it += 1
         F = -g
-        power = float(F @ v)
+        power = _dot(F, v)
         if power > 0:
             positive += 1
             if positive > n_delay:
@@ -677,9 +728,9 @@ def fire(fun, x0, residual, tol: float, max_iterations: int = 20000, hess=None,
             x = x - 0.5 * dt * v          # take back half of the last (uphill) step
             v[:] = 0.0
         v += dt * F
-        fn = float(np.sqrt(F @ F))
+        fn = float(np.sqrt(_dot(F, F)))
         if fn > 0:
-            vn = float(np.sqrt(v @ v))
+            vn = float(np.sqrt(_dot(v, v)))
             v = (1.0 - alpha) * v + (alpha * vn / fn) * F
         dx = dt * v
         cap = _cap(dx, max_step, block)
