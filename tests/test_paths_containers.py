@@ -209,3 +209,35 @@ def test_paths_study_report(records, tmp_path):
     assert list(pred["path"]) == [f"tinyp-r{r:g}-walls" for r in (0.0, 0.5, 1.0)]
     for f in ("walls/paths_collapse.png", "walls/paths_prediction.png"):
         assert (out / f).stat().st_size > 10_000
+
+
+@pytest.mark.yade
+@pytest.mark.slow
+def test_yade_moves_the_lateral_walls_on_the_isotropic_path(tmp_path):
+    """YADE on r = 1 (tiny, a short path past jamming): the walls follow the loading path's box
+    and the stress is isotropic within the packing's scatter."""
+    require_yade()
+    base = scene_mod.load(SCENES / "tiny.toml")
+    sc = base.with_changes(scene={"name": "tiny-r1"},
+                           loading={"lateral_ratio": 1.0, "final_eps33": 0.1, "increment": 0.02,
+                                    "probe_eps33": [0.1]})
+    sp = tmp_path / "r1.toml"
+    sp.write_text(scene_mod.to_toml(sc))
+    pk = tmp_path / "packing.npz"
+    packing_for_scene(sc).save(pk)
+    out = tmp_path / "yade"
+    r = subprocess.run(["yade", "-n", "-x", "-j1", str(REPO / "yade_scripts" / "compact.py"),
+                        "--scene", str(sp), "--packing", str(pk), "--out", str(out),
+                        "--threads", "1"], cwd=REPO, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    steps = pd.read_csv(out / "steps.csv")
+    lp = loading_path(sc)
+    for _, row in steps.iterrows():
+        A = lp.box(float(row["eps33"])).A
+        assert (row["lx"], row["ly"], row["lz"]) == pytest.approx(tuple(np.diag(A)), rel=1e-12)
+    last = steps.iloc[-1]
+    assert last["state"] == "jammed"
+    k = last["sigma11"] / last["sigma33"], last["sigma22"] / last["sigma33"]
+    # measured 0.99 and 0.94 here; gma.pma at 500 spheres: 0.96-1.10 on r = 1, 0.80-0.87 on
+    # the die (r = 0), so the bounds tell the paths apart
+    assert all(0.88 < v < 1.12 for v in k), k
