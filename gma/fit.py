@@ -655,6 +655,148 @@ def _weights(d: np.ndarray, names, weights, cov6, rel_floor) -> np.ndarray:
 # --------------------------------------------------------------------------
 # The fit
 # --------------------------------------------------------------------------
+def _exact_inverse(meas: Measured, method: str, rel_floor: float, big: float):
+    """(exact solutions, infeasible candidates, notes, evaluations) of step 1 of the module
+    docstring: the feasible roots that match all six TI components, at most MAX_EXACT; the
+    infeasible ones become starts of the multi-start search."""
+    d6 = np.array([meas.ti[k] for k in TI6])
+    ex = _Problem(np.array([meas.ti[k] for k in TI6]),
+                  1.0 / np.maximum(np.abs([meas.ti[k] for k in TI6]), rel_floor * big),
+                  TI6, method)
+    exact_sols, infeasible, notes = [], [], []
+    for cand in exact_candidates(meas.ti, method):
+        th0 = theta_from_params(cand)
+        if not _feasible_theta(th0, tol=1e-3):
+            infeasible.append(th0)             # clearly outside: only a start
+            continue
+        try:
+            th, _ = ex.polish_free(th0)
+        except (ValueError, OverflowError, np.linalg.LinAlgError):
+            continue
+        if not np.all(np.isfinite(th)):
+            continue
+        if _is_exact(th, d6, big, method) and _feasible_theta(th):
+            th = _project_theta(th)
+            if _is_exact(th, d6, big, method):
+                if not any(np.allclose(th, s, rtol=1e-6, atol=1e-6) for s in exact_sols):
+                    exact_sols.append(th)
+                if len(exact_sols) >= MAX_EXACT:
+                    notes.append(f"stopped after {MAX_EXACT} exact solutions")
+                    break
+                continue
+        infeasible.append(th)
+    return exact_sols, infeasible, notes, ex.nfev
+
+
+def _free_directions(grads) -> np.ndarray:
+    """(5, k) orthonormal basis of the theta directions the active constraints leave free."""
+    if not grads:
+        return np.eye(5)
+    _, sg, vg = np.linalg.svd(np.array(grads))
+    r_g = int(np.sum(sg > 1e-12))
+    return vg[r_g:].T
+
+
+@dataclass(frozen=True)
+class _Uncertainty:
+    """What the Jacobian at the optimum says (module docstring, Uncertainty and
+    Identifiability), in the free directions of the active constraints."""
+
+    singular_values: np.ndarray
+    weak_direction: np.ndarray
+    rank: int
+    condition: float
+    identifiable: bool
+    directions: np.ndarray
+    cov_theta: np.ndarray
+    source: str
+
+
+def _identifiability(JT: np.ndarray, T: np.ndarray):
+    """(singular values, weak direction, rank, condition, Vt) of the restricted Jacobian."""
+    if not T.shape[1]:
+        return np.zeros(0), np.zeros(5), 0, 1.0, np.zeros((0, 0))
+    _, sv, Vt = np.linalg.svd(JT)
+    weak = T @ Vt[-1]
+    rank = int(np.sum(sv > 1e-10 * sv[0])) if sv[0] > 0 else 0
+    cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf
+    return sv, weak, rank, cond, Vt
+
+
+def _parameter_covariance(JT, T, meas: Measured, names, w, exact: bool, res_final):
+    """(cov_theta (5, 5), source): sandwich with measurement errors, else the residual
+    variance of an inexact over-determined fit, else zero ('none')."""
+    if T.shape[1] == 0:
+        return np.zeros((5, 5)), "none"
+    A = np.linalg.pinv(JT, rcond=1e-12)
+    source = "none"
+    if meas.cov6 is not None:
+        idx = [TI6.index(k) for k in names]
+        Sd = meas.cov6[np.ix_(idx, idx)]
+        cov_eta = A @ (w[:, None] * Sd * w[None, :]) @ A.T
+        source = "measurement"
+    elif len(names) > T.shape[1] and not exact and np.any(res_final):
+        s2 = float(res_final @ res_final) / (len(names) - T.shape[1])
+        cov_eta = s2 * A @ A.T
+        source = "residual"
+    else:
+        cov_eta = np.zeros((T.shape[1], T.shape[1]))
+    return T @ cov_eta @ T.T, source
+
+
+def _uncertainty(prob: _Problem, theta, grads, meas: Measured, names, w, exact: bool,
+                 res_final, flags: list) -> _Uncertainty:
+    """Identifiability and covariance at ``theta``; adds their flags to ``flags``."""
+    T = _free_directions(grads)
+    JT = _jacobian(prob, theta) @ T
+    sv, weak, rank, cond, Vt = _identifiability(JT, T)
+    identifiable = bool(rank == T.shape[1] and cond < IDENT_COND)
+    directions = T @ Vt.T if T.shape[1] else np.zeros((5, 0))
+    if not identifiable:
+        flags.append("not_identifiable")
+    if rank < T.shape[1] and "non_unique" not in flags:
+        # a rank-deficient Jacobian at an exact fit is a family of exact solutions (Kn = Ks
+        # with any fabric: a40 drops out), whatever the root search returned
+        flags.append("non_unique")
+    elif cond > WEAK_COND:
+        flags.append("weakly_identifiable")
+    cov_theta, source = _parameter_covariance(JT, T, meas, names, w, exact, res_final)
+    if source == "none":
+        flags.append("no_uncertainty")
+    return _Uncertainty(sv, weak, rank, cond, identifiable, directions, cov_theta, source)
+
+
+def _parameter_statistics(p: model.TIParams, cov_theta: np.ndarray):
+    """(sd per parameter, correlation matrix) from the covariance in theta."""
+    sd_theta = np.sqrt(np.clip(np.diag(cov_theta), 0, None))
+    sd_out = {"Kn": p.Kn * sd_theta[0], "Ks": p.Ks * sd_theta[1], "a20": sd_theta[2],
+              "a40": sd_theta[3], "a20p": sd_theta[4]}
+    with np.errstate(divide="ignore", invalid="ignore"):
+        corr = cov_theta / np.outer(sd_theta, sd_theta)
+    corr = np.where(np.outer(sd_theta, sd_theta) > 0, corr, 0.0)
+    np.fill_diagonal(corr, 1.0)
+    return sd_out, corr
+
+
+def _fitted_and_errors(theta, meas: Measured, method: str, floor: float):
+    """(fitted, rel_error) of the model at ``theta``: the ORTHO9 and TI6 components, and
+    (fit - measured) / max(|measured|, floor) against the measured C (ORTHO9) and its TI
+    projection (``ti_`` keys)."""
+    Cfit = model_stiffness(theta, method)
+    fitted = {k: float(Cfit[VOIGT_INDEX[k]]) for k in ORTHO9}
+    rel_err = {}
+    for k in TI6:
+        fv = float(Cfit[VOIGT_INDEX[k]])
+        rel_err[k] = (fv - meas.ti[k]) / max(abs(meas.ti[k]), floor)
+    fitted_ti = {k: float(Cfit[VOIGT_INDEX[k]]) for k in TI6}
+    rel_err_o = {}
+    for k in ORTHO9:
+        mv = float(meas.C[VOIGT_INDEX[k]])
+        rel_err_o[k] = (fitted[k] - mv) / max(abs(mv), floor)
+    return ({**fitted, **fitted_ti},
+            {**rel_err_o, **{f"ti_{k}": v for k, v in rel_err.items()}})
+
+
 def fit(C, *, sd=None, components=TI6, weights="relative", method: str = "closed",
         n_starts: int = 4, rel_floor: float = REL_FLOOR, zero_floor: float = ZERO_FLOOR,
         exact_inverse: bool = True) -> FitResult:
@@ -678,45 +820,17 @@ def fit(C, *, sd=None, components=TI6, weights="relative", method: str = "closed
         return _empty(meas, names, ["no_load_bearing"] + flags)
     w = _weights(d, names, weights, meas.cov6, rel_floor)
     prob = _Problem(d, w, names, method)
-    rel_scale = np.maximum(np.abs(d), rel_floor * big)
     notes = []
 
-    # 1. exact inverse
-    d6 = np.array([meas.ti[k] for k in TI6])
-    exact_sols = []
-    infeasible = []
+    exact_sols, infeasible = [], []
     if exact_inverse:
-        ex = _Problem(np.array([meas.ti[k] for k in TI6]),
-                      1.0 / np.maximum(np.abs([meas.ti[k] for k in TI6]), rel_floor * big),
-                      TI6, method)
-        for cand in exact_candidates(meas.ti, method):
-            th0 = theta_from_params(cand)
-            if not _feasible_theta(th0, tol=1e-3):
-                infeasible.append(th0)             # clearly outside: only a start
-                continue
-            try:
-                th, _ = ex.polish_free(th0)
-            except (ValueError, OverflowError, np.linalg.LinAlgError):
-                continue
-            if not np.all(np.isfinite(th)):
-                continue
-            if _is_exact(th, d6, big, method) and _feasible_theta(th):
-                th = _project_theta(th)
-                if _is_exact(th, d6, big, method):
-                    if not any(np.allclose(th, s, rtol=1e-6, atol=1e-6) for s in exact_sols):
-                        exact_sols.append(th)
-                    if len(exact_sols) >= MAX_EXACT:
-                        notes.append(f"stopped after {MAX_EXACT} exact solutions")
-                        break
-                    continue
-            infeasible.append(th)
-        prob.nfev += ex.nfev
-    theta = None
+        exact_sols, infeasible, ex_notes, ex_nfev = _exact_inverse(meas, method, rel_floor, big)
+        notes += ex_notes
+        prob.nfev += ex_nfev
     if exact_sols:
         # among several exact solutions: the one with the smallest objective
         costs = [float(np.sum(prob.resid_theta(t) ** 2)) for t in exact_sols]
         theta = exact_sols[int(np.argmin(costs))]
-        cost = min(costs)
         if len(exact_sols) > 1:
             flags.append("non_unique")
             notes.append(f"{len(exact_sols)} feasible exact solutions")
@@ -729,94 +843,34 @@ def fit(C, *, sd=None, components=TI6, weights="relative", method: str = "closed
         flags.append("measured_not_positive_definite")
 
     res_final = prob.resid_theta(theta)
+    d6 = np.array([meas.ti[k] for k in TI6])
     exact = bool(exact_sols) or _is_exact(theta, d6, big, method)
     active, grads = _active(theta)
     if active:
         flags.append("constraint_active")
-
-    # uncertainty and identifiability
-    J = _jacobian(prob, theta)
-    if grads:
-        G = np.array(grads)
-        _, sg, vg = np.linalg.svd(G)
-        r_g = int(np.sum(sg > 1e-12))
-        T = vg[r_g:].T                                     # (5, 5 - r_g)
-    else:
-        T = np.eye(5)
-    JT = J @ T
-    # identifiability of what the active constraints leave free
-    if T.shape[1]:
-        _, sv, Vt = np.linalg.svd(JT)
-        weak = T @ Vt[-1]
-        rank = int(np.sum(sv > 1e-10 * sv[0])) if sv[0] > 0 else 0
-        cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf
-    else:
-        sv, weak, rank, cond, Vt = np.zeros(0), np.zeros(5), 0, 1.0, np.zeros((0, 0))
-    identifiable = bool(rank == T.shape[1] and cond < IDENT_COND)
-    directions = T @ Vt.T if T.shape[1] else np.zeros((5, 0))
-    if not identifiable:
-        flags.append("not_identifiable")
-    if rank < T.shape[1] and "non_unique" not in flags:
-        # a rank-deficient Jacobian at an exact fit is a family of exact solutions (Kn = Ks
-        # with any fabric: a40 drops out), whatever the root search returned
-        flags.append("non_unique")
-    elif cond > WEAK_COND:
-        flags.append("weakly_identifiable")
-    cov_theta = np.zeros((5, 5))
-    source = "none"
-    if T.shape[1] > 0:
-        A = np.linalg.pinv(JT, rcond=1e-12)
-        if meas.cov6 is not None:
-            idx = [TI6.index(k) for k in names]
-            Sd = meas.cov6[np.ix_(idx, idx)]
-            cov_eta = A @ (w[:, None] * Sd * w[None, :]) @ A.T
-            source = "measurement"
-        elif len(names) > T.shape[1] and not exact and np.any(res_final):
-            s2 = float(res_final @ res_final) / (len(names) - T.shape[1])
-            cov_eta = s2 * A @ A.T
-            source = "residual"
-        else:
-            cov_eta = np.zeros((T.shape[1], T.shape[1]))
-        cov_theta = T @ cov_eta @ T.T
-    if source == "none":
-        flags.append("no_uncertainty")
-    sd_theta = np.sqrt(np.clip(np.diag(cov_theta), 0, None))
+    unc = _uncertainty(prob, theta, grads, meas, names, w, exact, res_final, flags)
     p = params_from_theta(theta)
-    values = dict(zip(PARAM_NAMES, (p.Kn, p.Ks, p.a20, p.a40, p.a20p)))
-    sd_out = {"Kn": p.Kn * sd_theta[0], "Ks": p.Ks * sd_theta[1], "a20": sd_theta[2],
-              "a40": sd_theta[3], "a20p": sd_theta[4]}
-    with np.errstate(divide="ignore", invalid="ignore"):
-        corr = cov_theta / np.outer(sd_theta, sd_theta)
-    corr = np.where(np.outer(sd_theta, sd_theta) > 0, corr, 0.0)
-    np.fill_diagonal(corr, 1.0)
-
-    Cfit = model_stiffness(theta, method)
-    fitted = {k: float(Cfit[VOIGT_INDEX[k]]) for k in ORTHO9}
-    rel_err = {}
-    for k in TI6:
-        fv = float(Cfit[VOIGT_INDEX[k]])
-        rel_err[k] = (fv - meas.ti[k]) / max(abs(meas.ti[k]), rel_floor * big)
-    fitted_ti = {k: float(Cfit[VOIGT_INDEX[k]]) for k in TI6}
-    rel_err_o = {}
-    for k in ORTHO9:
-        mv = float(meas.C[VOIGT_INDEX[k]])
-        rel_err_o[k] = (fitted[k] - mv) / max(abs(mv), rel_floor * big)
+    sd_out, corr = _parameter_statistics(p, unc.cov_theta)
+    fitted, rel_error = _fitted_and_errors(theta, meas, method, rel_floor * big)
     return FitResult(
-        params=values, measured=dict(meas.ti), fitted={**fitted, **fitted_ti},
-        rel_error={**rel_err_o, **{f"ti_{k}": v for k, v in rel_err.items()}},
+        params=dict(zip(PARAM_NAMES, (p.Kn, p.Ks, p.a20, p.a40, p.a20p))),
+        measured=dict(meas.ti), fitted=fitted, rel_error=rel_error,
         residuals=res_final, objective=float(res_final @ res_final), exact=exact,
         n_exact=len(exact_sols),
         solutions=tuple(dict(zip(PARAM_NAMES, params_from_theta(t).as_array()))
                         for t in exact_sols),
-        active=tuple(active), sd=sd_out, corr=corr, cov_theta=cov_theta,
-        uncertainty_source=source, singular_values=sv, condition=cond, rank=rank,
-        identifiable=identifiable, weak_direction=weak, directions=directions,
+        active=tuple(active), sd=sd_out, corr=corr, cov_theta=unc.cov_theta,
+        uncertainty_source=unc.source, singular_values=unc.singular_values,
+        condition=unc.condition, rank=unc.rank, identifiable=unc.identifiable,
+        weak_direction=unc.weak_direction, directions=unc.directions,
         margin_xi=float(ti_min(p.a20, p.a40)),
         margin_xip=float(1.0 + min(p.a20p, -0.5 * p.a20p)), flags=tuple(flags),
         components=names, n_evaluations=prob.nfev, notes=tuple(notes))
 
 
-def _multistart(prob: _Problem, meas: Measured, names, w, d, infeasible, n_starts, method):
+def _start_points(names, w, d, infeasible, n_starts: int, method: str) -> list:
+    """The starts of the multi-start search: the best distinct grid shapes at their best Kn,
+    then the projected infeasible exact candidates."""
     th_grid, comp_grid = _start_grid(method)
     idx = [TI6.index(k) for k in names]
     F = comp_grid[:, idx]                                  # model at Kn = 1
@@ -850,26 +904,38 @@ def _multistart(prob: _Problem, meas: Measured, names, w, d, infeasible, n_start
             add(k, scale / math.sqrt(den[k]))
     for th in infeasible:
         starts.append(_project_theta(th))
-    # stage 1: every start, loosely; stage 2: the best, tightly
+    return starts
+
+
+_SOLVE_ERRORS = (ValueError, OverflowError, np.linalg.LinAlgError)
+
+
+def _best_rough(prob: _Problem, starts):
+    """Stage 1: every start, loosely; the best (theta, cost)."""
     best, best_cost = None, math.inf
     for th0 in starts:
         try:
             th, c = prob.solve_rough(th0)
-        except (ValueError, OverflowError, np.linalg.LinAlgError):
+        except _SOLVE_ERRORS:
             continue
         if c < best_cost:
             best, best_cost = th, c
     if best is None:                                     # pragma: no cover - defensive
         best = starts[0] if starts else np.array([0.0, 0.0, 0.0, 0.0, 0.0])
         best_cost = float(np.sum(prob.resid_theta(best) ** 2))
-    rough = best
+    return best, best_cost
+
+
+def _refine(prob: _Problem, rough, rough_cost):
+    """Stage 2: the best start tightly, and near the boundary of F the optimum on the
+    boundary itself and at the corner; the lowest cost wins."""
+    best, best_cost = rough, rough_cost
     try:
         th, c = prob.solve_interior(rough, max_nfev=60)
         if c <= best_cost:
             best, best_cost = th, c
-    except (ValueError, OverflowError, np.linalg.LinAlgError):
+    except _SOLVE_ERRORS:
         pass
-    # near the boundary of F: the optimum on the boundary itself, and at the corner
     if float(ti_min(best[2], best[3])) < 1e-2:
         faces = [prob.solve_boundary]
         if math.hypot(best[2] - TI_CORNER[0], best[3] - TI_CORNER[1]) < 0.2:
@@ -879,9 +945,13 @@ def _multistart(prob: _Problem, meas: Measured, names, w, d, infeasible, n_start
                 thb, cb = solve(rough if ti_min(rough[2], rough[3]) < 1e-2 else best)
                 if cb <= best_cost:
                     best, best_cost = thb, cb
-            except (ValueError, OverflowError, np.linalg.LinAlgError):
+            except _SOLVE_ERRORS:
                 pass
-    # snap to bounds reached
+    return best, best_cost
+
+
+def _snap_to_bounds(prob: _Problem, best, best_cost):
+    """a'20 and Ks/Kn within 1e-7 of a bound put on it, when that costs nothing."""
     snapped = best.copy()
     for bound in A20P_BOUNDS:
         if abs(snapped[4] - bound) < 1e-7:
@@ -892,8 +962,16 @@ def _multistart(prob: _Problem, meas: Measured, names, w, d, infeasible, n_start
             snapped[1] = snapped[0] + bound
     c_snap = float(np.sum(prob.resid_theta(snapped) ** 2))
     if c_snap <= best_cost * (1 + 1e-9) + 1e-300:
-        best, best_cost = snapped, c_snap
+        return snapped, c_snap
     return best, best_cost
+
+
+def _multistart(prob: _Problem, meas: Measured, names, w, d, infeasible, n_starts, method):
+    """Step 2 of the module docstring: (theta, cost) of the best refined start."""
+    starts = _start_points(names, w, d, infeasible, n_starts, method)
+    rough, rough_cost = _best_rough(prob, starts)
+    best, best_cost = _refine(prob, rough, rough_cost)
+    return _snap_to_bounds(prob, best, best_cost)
 
 
 def _empty(meas: Measured, names, flags, floor: float | None = None) -> FitResult:

@@ -435,6 +435,282 @@ def _solve_sigma(G: np.ndarray, odd: np.ndarray):
     return sig, known
 
 
+@dataclass
+class _Evaluation:
+    """One probe point on its way to a ProbeResult: the inputs every step reads, and the
+    flags and notes the steps add (in the order the module docstring lists them)."""
+
+    data: ProbeData
+    E0: float
+    V: float
+    sigma_wall: np.ndarray | None      # the given stress as Voigt (6,), or None
+    sigma_given: np.ndarray            # (6,) bool: which components of it were given
+    scheme: str
+    noise_sd: float                    # J per energy
+    flags: list = field(default_factory=list)
+    notes: list = field(default_factory=list)
+
+    @property
+    def plus_rows(self) -> np.ndarray:
+        return np.flatnonzero(self.data.sign > 0)
+
+    @property
+    def minus_rows(self) -> np.ndarray:
+        return np.flatnonzero(self.data.sign < 0)
+
+    @property
+    def both_signs(self) -> bool:
+        return bool(len(self.plus_rows) and len(self.minus_rows))
+
+    @property
+    def model_rows(self):
+        """The rows of the scheme's own estimator (None: all of them)."""
+        return self.plus_rows if self.scheme == "one-sided" else None
+
+    @property
+    def model_sigma(self):
+        """The stress the scheme's estimator takes as known (central solves for it)."""
+        return self.sigma_wall if self.scheme in ("one-sided", "lstsq") else None
+
+    @property
+    def dW(self) -> np.ndarray:
+        """Energy change per unit volume of each probe row (Pa)."""
+        return (self.data.energy - self.E0) / self.V
+
+    @property
+    def tol_E(self) -> float:
+        """Tolerance of the energy tests per energy involved, Pa * (strain)^2."""
+        return 6.0 * self.noise_sd / self.V
+
+    def linear(self, ij, sigma_v=None, rows=None, scheme=None) -> "_Linear":
+        return _Linear(self.data, self.V, scheme or self.scheme, ij, sigma_v, rows)
+
+
+def _choose_scheme(data: ProbeData, scheme: str | None, flags: list, notes: list) -> str:
+    """The scheme asked for, or for None: central when every probe has its mirrored pair."""
+    if scheme is None:
+        try:
+            _pairs(data)
+            scheme = "central"
+        except ValueError as exc:
+            scheme = "one-sided"
+            if np.any(data.sign < 0):
+                flags.append("central_incomplete")
+                notes.append(f"evaluated one-sided: {exc}")
+    if scheme not in SCHEMES:
+        raise ValueError(f"scheme={scheme!r}: allowed {SCHEMES}")
+    return scheme
+
+
+def _choose_unknowns(ev: _Evaluation, unknowns: str) -> str:
+    """'auto': the 21 components when the probes determine them, else the nine."""
+    if unknowns != "auto":
+        return unknowns
+    try:
+        full = ev.linear(FULL21_IJ, ev.model_sigma, ev.model_rows)
+    except ValueError:
+        return "ortho9"
+    return "full21" if full.rank == full.A.shape[1] and not full.undetermined else "ortho9"
+
+
+def _note_design(ev: _Evaluation, lin: "_Linear") -> None:
+    """Flags of the engine rows and of the design: engine flags, rank, unexcited components."""
+    for f in sorted(set(ev.data.flags)):
+        if f.lower() not in _CLEAN_FLAGS:
+            ev.flags.append(f"probe:{f}")
+    if lin.rank < lin.A.shape[1]:
+        ev.flags.append("rank_deficient")
+    if lin.undetermined:
+        ev.notes.append("not excited by the probes, reported as 0: "
+                        + ", ".join(f"C{i + 1}{j + 1}" for i, j in lin.undetermined))
+
+
+def _carries_no_load(ev: _Evaluation) -> bool:
+    """No positive energy, or no probe moves the energy above the noise floor."""
+    floor = max(ev.noise_sd, 1e-300)
+    return not ev.E0 > 0 or bool(np.all(np.abs(ev.data.energy - ev.E0) <= floor))
+
+
+def _unloaded_result(ev: _Evaluation, lin: "_Linear", unknowns: str, names) -> ProbeResult:
+    """C = 0 for a point without a load-bearing network; the given stress, if any."""
+    ev.flags.insert(0, "no_load_bearing")
+    zero = {k: 0.0 for k in ORTHO9}
+    sig = ev.sigma_wall if ev.sigma_wall is not None else np.zeros(6)
+    return ProbeResult(
+        C=np.zeros((6, 6)), components=dict(zero),
+        full={k: 0.0 for k in FULL21} if unknowns == "full21" else {},
+        ti={k: 0.0 for k in TI_NAMES}, symmetry_defect=0.0, condition=lin.condition(),
+        error=dict(zero), error_parts={p: dict(zero) for p in
+                                       ("third_order", "residual", "noise")},
+        sigma=sig, sigma_known=ev.sigma_given.copy(),
+        sigma_source="given" if ev.sigma_wall is not None else "probes",
+        sigma_wall=ev.sigma_wall, sigma_mismatch=0.0, flags=tuple(ev.flags), scheme=ev.scheme,
+        unknowns=names, n_equations=lin.A.shape[0], magnitude=float(np.abs(ev.data.de).max()),
+        notes=tuple(ev.notes))
+
+
+def _residual_error(lin: "_Linear", resid: np.ndarray) -> np.ndarray:
+    """(9,) standard errors of an over-determined full-rank fit; zeros otherwise."""
+    m_eq, n_unk = lin.A.shape
+    if not (m_eq > n_unk and lin.rank == n_unk):
+        return np.zeros(9)
+    s2 = float(resid @ resid) / (m_eq - n_unk)
+    cov = s2 * np.linalg.inv(lin.A.T @ lin.A)
+    return _ortho_vector(np.sqrt(np.clip(np.diag(cov)[: lin.n], 0, None)), lin.ij)
+
+
+def _point_stress(ev: _Evaluation, lin: "_Linear", sig_hat, stress_tol: float):
+    """(sigma, known, source, mismatch): the probe stress when the scheme estimates one
+    (compared with the given stress; flag 'stress_mismatch'), else the given stress."""
+    if sig_hat is not None:
+        sig, known, source = sig_hat, lin.sigma_known, "probes"
+    else:
+        sig, known, source = ev.sigma_wall, ev.sigma_given.copy(), "given"
+    mismatch = 0.0
+    both = known & ev.sigma_given
+    if ev.sigma_wall is not None and source == "probes" and both.any():
+        ref = max(float(np.abs(ev.sigma_wall[both]).max()), 1e-300)
+        mismatch = float(np.abs(sig[both] - ev.sigma_wall[both]).max() / ref)
+        if mismatch > stress_tol:
+            ev.flags.append("stress_mismatch")
+    return sig, known, source, mismatch
+
+
+def _reference_stress(ev: _Evaluation, lin: "_Linear", sig_hat):
+    """The stress of the one-sided and asymmetry estimates: the given components, the probe
+    estimate for the others (e.g. shear next to the walls' normal stresses); None without a
+    given stress."""
+    if ev.sigma_wall is None:
+        return None
+    sigma_ref = ev.sigma_wall.copy()
+    if sig_hat is not None:
+        fill = ~ev.sigma_given & lin.sigma_known
+        sigma_ref[fill] = sig_hat[fill]
+    return sigma_ref
+
+
+def _third_order_error(ev: _Evaluation, ij, sigma_ref) -> np.ndarray:
+    """(9,) |C+ - C-| / 2 of the one-sided estimates from each sign alone (zeros, with a
+    note, when a sign or the reference stress is missing or a sign alone is not enough)."""
+    if sigma_ref is None or not ev.both_signs:
+        ev.notes.append("third-order error not estimated (needs both signs and a given stress)")
+        return np.zeros(9)
+    try:
+        cp = ev.linear(ij, sigma_ref, ev.plus_rows, scheme="one-sided")
+        cm = ev.linear(ij, sigma_ref, ev.minus_rows, scheme="one-sided")
+    except ValueError as exc:
+        why = str(exc)
+    else:
+        if cp.rank == cp.n and cm.rank == cm.n and cp.ij == cm.ij:
+            xp, _, _ = cp.solve(ev.data.energy, ev.E0)
+            xm, _, _ = cm.solve(ev.data.energy, ev.E0)
+            return _ortho_vector(0.5 * np.abs(xp - xm), cp.ij)
+        why = (f"the '+' rows determine {cp.rank} of {cp.n} unknowns, the '-' rows "
+               f"{cm.rank} of {cm.n}")
+    ev.flags.append("third_order_unestimated")
+    ev.notes.append(f"third-order error not estimated: {why}")
+    return np.zeros(9)
+
+
+def _energy_drop(ev: _Evaluation, q, rows, variance: float, what: str) -> bool:
+    """Some q below zero by more than the noise of the energies in it (``variance``: the
+    sum of their squared coefficients, in units of one energy's variance); noted."""
+    low = q < -ev.tol_E * math.sqrt(variance)
+    if np.any(low):
+        ev.notes.append(what + ", ".join(ev.data.names[k] for k in rows[low]))
+        return True
+    return False
+
+
+def _pair_energy_drop(ev: _Evaluation, pl, mi) -> bool:
+    """dW+ + dW- below zero for a complete pair: the energy fell (E+ + E- - 2 E0)."""
+    return _energy_drop(ev, ev.dW[pl] + ev.dW[mi], pl, 6.0,
+                        "energy drop: dW+ + dW- < 0 for probe(s) ")
+
+
+def _second_differences_disagree(ev: _Evaluation, pl, mi, sigma_ref, asymmetry_tol) -> bool:
+    """The +h and -h second differences of a pair, about the reference stress, differ."""
+    dW, g_all = ev.dW, engineering(ev.data.de)
+    qp = dW[pl] - g_all[pl] @ sigma_ref
+    qm = dW[mi] - g_all[mi] @ sigma_ref
+    bad = np.abs(qp - qm) > asymmetry_tol * np.abs(qp + qm) + 2.0 * ev.tol_E
+    if np.any(bad):
+        ev.notes.append("+h/-h second differences disagree for probe(s) "
+                        + ", ".join(ev.data.names[k] for k in pl[bad]))
+        return True
+    return False
+
+
+def _odd_parts_disagree(ev: _Evaluation, pl, mi, asymmetry_tol) -> bool:
+    """Without a reference stress: the pairs' odd parts against the stress of the singles
+    (flag 'rearrangement_unchecked' when no pair can be tested that way)."""
+    dW, g_all = ev.dW, engineering(ev.data.de)
+    q = dW[pl] + dW[mi]
+    odd = 0.5 * (dW[pl] - dW[mi])
+    G = g_all[pl]
+    singles = np.count_nonzero(G, axis=1) == 1
+    pairs_ok = np.zeros(0, bool)
+    found = False
+    if singles.any() and (~singles).any():
+        s_single, known_s = _solve_sigma(G[singles], odd[singles])
+        pairs_ok = np.all((G[~singles] != 0) <= known_s, axis=1)
+        pred = G[~singles] @ s_single
+        bad = pairs_ok & (np.abs(odd[~singles] - pred)
+                          > asymmetry_tol * np.abs(q[~singles]) + 2.0 * ev.tol_E)
+        if np.any(bad):
+            found = True
+            ev.notes.append("odd parts of pair probe(s) disagree with the singles")
+    if not pairs_ok.any():
+        _add_flag(ev.flags, "rearrangement_unchecked")
+        ev.notes.append("no asymmetry test: no reference stress, and no pair probe "
+                        "whose components single probes determine")
+    return found
+
+
+def _pair_tests(ev: _Evaluation, sigma_ref, asymmetry_tol) -> bool:
+    """The +/- pair tests of the rearrangement check, on the complete pairs."""
+    pl, mi, unpaired = _complete_pairs(ev.data)
+    if unpaired:
+        _add_flag(ev.flags, "rearrangement_unchecked")
+        ev.notes.append("no +/- pair test for probe(s) " + ", ".join(unpaired)
+                        + " (no complete mirrored pair)")
+    if not len(pl):
+        return False
+    found = _pair_energy_drop(ev, pl, mi)
+    if sigma_ref is not None:
+        found = _second_differences_disagree(ev, pl, mi, sigma_ref, asymmetry_tol) or found
+    else:
+        found = _odd_parts_disagree(ev, pl, mi, asymmetry_tol) or found
+    return found
+
+
+def _drop_below_linear_term(ev: _Evaluation, sigma_ref) -> bool:
+    """dW - sigma . g below zero (beyond the noise) for a row of a non-central scheme."""
+    dW, g_all = ev.dW, engineering(ev.data.de)
+    sel = ev.plus_rows if ev.scheme == "one-sided" else np.arange(len(dW))
+    return _energy_drop(ev, dW[sel] - g_all[sel] @ sigma_ref, sel, 2.0,
+                        "energy drop below the linear term for probe(s) ")
+
+
+def _rearranged(ev: _Evaluation, sigma_ref, asymmetry_tol: float) -> bool:
+    """The energies against the quadratic model (module docstring, flag 'rearrangement')."""
+    found = False
+    if ev.scheme == "central" or ev.both_signs:
+        found = _pair_tests(ev, sigma_ref, asymmetry_tol)
+    elif sigma_ref is None:
+        # one sign, no reference stress (scheme 'lstsq'): neither the pair tests nor the
+        # drop below the linear term can be evaluated
+        _add_flag(ev.flags, "rearrangement_unchecked")
+        ev.notes.append("no rearrangement test: one sign only and no reference stress")
+    if ev.scheme != "central" and sigma_ref is not None:
+        found = _drop_below_linear_term(ev, sigma_ref) or found
+    return found
+
+
+def _ortho_dict(v) -> dict:
+    return dict(zip(ORTHO9, map(float, v)))
+
+
 # --- the public function -------------------------------------------------------------
 
 def stiffness_from_probes(probes, E0: float, V: float, sigma=None, *, scheme: str | None = None,
@@ -464,201 +740,40 @@ def stiffness_from_probes(probes, E0: float, V: float, sigma=None, *, scheme: st
     sigma_wall, sigma_given = _sigma_voigt(sigma)
     flags: list[str] = []
     notes: list[str] = []
-    if scheme is None:
-        try:
-            _pairs(data)
-            scheme = "central"
-        except ValueError as exc:
-            scheme = "one-sided"
-            if np.any(data.sign < 0):
-                flags.append("central_incomplete")
-                notes.append(f"evaluated one-sided: {exc}")
-    if scheme not in SCHEMES:
-        raise ValueError(f"scheme={scheme!r}: allowed {SCHEMES}")
+    scheme = _choose_scheme(data, scheme, flags, notes)
+    ev = _Evaluation(data, E0, V, sigma_wall, sigma_given, scheme,
+                     noise_sd=abs(energy_noise) * abs(E0), flags=flags, notes=notes)
 
-    plus_rows = np.flatnonzero(data.sign > 0)
-    minus_rows = np.flatnonzero(data.sign < 0)
-    rows = plus_rows if scheme == "one-sided" else None
-    sig_for_model = sigma_wall if scheme in ("one-sided",) else (
-        sigma_wall if scheme == "lstsq" else None)
-
-    # Unknowns: 21 when the probes determine them.
-    if unknowns == "auto":
-        try:
-            full = _Linear(data, V, scheme, FULL21_IJ, sig_for_model, rows)
-            unknowns = ("full21" if full.rank == full.A.shape[1] and not full.undetermined
-                        else "ortho9")
-        except ValueError:
-            unknowns = "ortho9"
+    unknowns = _choose_unknowns(ev, unknowns)
     ij, names = _unknown_ij(unknowns)
-    lin = _Linear(data, V, scheme, ij, sig_for_model, rows)
-    for f in sorted(set(data.flags)):
-        if f.lower() not in _CLEAN_FLAGS:
-            flags.append(f"probe:{f}")
-    if lin.rank < lin.A.shape[1]:
-        flags.append("rank_deficient")
-    if lin.undetermined:
-        notes.append("not excited by the probes, reported as 0: "
-                     + ", ".join(f"C{i + 1}{j + 1}" for i, j in lin.undetermined))
-
-    noise_sd = abs(energy_noise) * abs(E0)                 # J per energy
-    floor = max(noise_sd, 1e-300)
-    dE = data.energy - E0
-    hmax = float(np.abs(data.de).max())
-    cond = lin.condition()
-
-    if not E0 > 0 or np.all(np.abs(dE) <= floor):
-        flags.insert(0, "no_load_bearing")
-        zero = {k: 0.0 for k in ORTHO9}
-        sig = sigma_wall if sigma_wall is not None else np.zeros(6)
-        known = sigma_given.copy()
-        return ProbeResult(
-            C=np.zeros((6, 6)), components=dict(zero),
-            full={k: 0.0 for k in FULL21} if unknowns == "full21" else {},
-            ti={k: 0.0 for k in TI_NAMES}, symmetry_defect=0.0, condition=cond,
-            error=dict(zero), error_parts={p: dict(zero) for p in
-                                           ("third_order", "residual", "noise")},
-            sigma=sig, sigma_known=known,
-            sigma_source="given" if sigma_wall is not None else "probes",
-            sigma_wall=sigma_wall, sigma_mismatch=0.0, flags=tuple(flags), scheme=scheme,
-            unknowns=names, n_equations=lin.A.shape[0], magnitude=hmax, notes=tuple(notes))
+    lin = ev.linear(ij, ev.model_sigma, ev.model_rows)
+    _note_design(ev, lin)
+    if _carries_no_load(ev):
+        return _unloaded_result(ev, lin, unknowns, names)
 
     x, sig_hat, resid = lin.solve(data.energy, E0)
     C = voigt_from_unknowns(x, lin.ij)
-    comp = {nm: float(C[i, j]) for nm, (i, j) in zip(ORTHO9, _ORTHO9_IJ)}
-    full_d = {nm: float(C[i, j]) for nm, (i, j) in zip(FULL21, FULL21_IJ)} \
-        if unknowns == "full21" else {}
-
-    # --- error parts (ORTHO9 order) ---
-    def ortho(vec_unknowns, ij_used=lin.ij):
-        return _ortho_vector(vec_unknowns, ij_used)
-
-    m_eq, n_unk = lin.A.shape
-    if m_eq > n_unk and lin.rank == n_unk:
-        s2 = float(resid @ resid) / (m_eq - n_unk)
-        cov = s2 * np.linalg.inv(lin.A.T @ lin.A)
-        e_res = ortho(np.sqrt(np.clip(np.diag(cov)[: lin.n], 0, None)))
-    else:
-        e_res = np.zeros(9)
-    e_noise = ortho(lin.noise_gain() * noise_sd)
-
-    # --- stress ---
-    if sig_hat is not None:
-        sig = sig_hat
-        known = lin.sigma_known
-        source = "probes"
-    else:
-        sig = sigma_wall
-        known = sigma_given.copy()
-        source = "given"
-    mismatch = 0.0
-    both = known & sigma_given
-    if sigma_wall is not None and source == "probes" and both.any():
-        ref = max(float(np.abs(sigma_wall[both]).max()), 1e-300)
-        mismatch = float(np.abs(sig[both] - sigma_wall[both]).max() / ref)
-        if mismatch > stress_tol:
-            flags.append("stress_mismatch")
-    # Reference stress of the one-sided and asymmetry estimates: the given
-    # components, the probe estimate for the others (e.g. shear next to the
-    # walls' normal stresses).
-    sigma_ref = None
-    if sigma_wall is not None:
-        sigma_ref = sigma_wall.copy()
-        if sig_hat is not None:
-            fill = ~sigma_given & lin.sigma_known
-            sigma_ref[fill] = sig_hat[fill]
-
-    e_third = np.zeros(9)
-    if sigma_ref is not None and len(plus_rows) and len(minus_rows):
-        why = None
-        try:
-            cp = _Linear(data, V, "one-sided", ij, sigma_ref, plus_rows)
-            cm = _Linear(data, V, "one-sided", ij, sigma_ref, minus_rows)
-        except ValueError as exc:
-            why = str(exc)
-        else:
-            if cp.rank == cp.n and cm.rank == cm.n and cp.ij == cm.ij:
-                xp, _, _ = cp.solve(data.energy, E0)
-                xm, _, _ = cm.solve(data.energy, E0)
-                e_third = ortho(0.5 * np.abs(xp - xm), cp.ij)
-            else:
-                why = (f"the '+' rows determine {cp.rank} of {cp.n} unknowns, the '-' rows "
-                       f"{cm.rank} of {cm.n}")
-        if why is not None:
-            flags.append("third_order_unestimated")
-            notes.append(f"third-order error not estimated: {why}")
-    else:
-        notes.append("third-order error not estimated (needs both signs and a given stress)")
+    e_res = _residual_error(lin, resid)
+    e_noise = _ortho_vector(lin.noise_gain() * ev.noise_sd, lin.ij)
+    sig, known, source, mismatch = _point_stress(ev, lin, sig_hat, stress_tol)
+    sigma_ref = _reference_stress(ev, lin, sig_hat)
+    e_third = _third_order_error(ev, ij, sigma_ref)
     err = np.sqrt(e_third ** 2 + e_res ** 2 + e_noise ** 2)
-
-    # --- rearrangement: the energies against the quadratic model ---
-    tol_E = 6.0 * noise_sd / V                        # Pa * (strain)^2, per energy
-    dW = dE / V
-    rearr = False
-    g_all = engineering(data.de)
-    if scheme == "central" or (len(plus_rows) and len(minus_rows)):
-        pl, mi, unpaired = _complete_pairs(data)
-        if unpaired:
-            _add_flag(flags, "rearrangement_unchecked")
-            notes.append("no +/- pair test for probe(s) " + ", ".join(unpaired)
-                         + " (no complete mirrored pair)")
-        if len(pl):
-            q = dW[pl] + dW[mi]
-            if np.any(q < -tol_E * math.sqrt(6.0)):
-                rearr = True
-                notes.append("energy drop: dW+ + dW- < 0 for probe(s) "
-                             + ", ".join(data.names[k] for k in pl[q < -tol_E * math.sqrt(6.0)]))
-            if sigma_ref is not None:
-                qp = dW[pl] - g_all[pl] @ sigma_ref
-                qm = dW[mi] - g_all[mi] @ sigma_ref
-                bad = np.abs(qp - qm) > asymmetry_tol * np.abs(qp + qm) + 2.0 * tol_E
-                if np.any(bad):
-                    rearr = True
-                    notes.append("+h/-h second differences disagree for probe(s) "
-                                 + ", ".join(data.names[k] for k in pl[bad]))
-            else:
-                odd = 0.5 * (dW[pl] - dW[mi])
-                G = g_all[pl]
-                singles = np.count_nonzero(G, axis=1) == 1
-                pairs_ok = np.zeros(0, bool)
-                if singles.any() and (~singles).any():
-                    s_single, known_s = _solve_sigma(G[singles], odd[singles])
-                    pairs_ok = np.all((G[~singles] != 0) <= known_s, axis=1)
-                    pred = G[~singles] @ s_single
-                    bad = pairs_ok & (np.abs(odd[~singles] - pred)
-                                      > asymmetry_tol * np.abs(q[~singles]) + 2.0 * tol_E)
-                    if np.any(bad):
-                        rearr = True
-                        notes.append("odd parts of pair probe(s) disagree with the singles")
-                if not pairs_ok.any():
-                    _add_flag(flags, "rearrangement_unchecked")
-                    notes.append("no asymmetry test: no reference stress, and no pair probe "
-                                 "whose components single probes determine")
-    elif sigma_ref is None:
-        # one sign, no reference stress (scheme 'lstsq'): neither the pair tests nor the
-        # drop below the linear term can be evaluated
-        _add_flag(flags, "rearrangement_unchecked")
-        notes.append("no rearrangement test: one sign only and no reference stress")
-    if scheme != "central" and sigma_ref is not None:
-        sel = plus_rows if scheme == "one-sided" else np.arange(len(dW))
-        q1 = dW[sel] - g_all[sel] @ sigma_ref
-        if np.any(q1 < -tol_E * math.sqrt(2.0)):
-            rearr = True
-            notes.append("energy drop below the linear term for probe(s) "
-                         + ", ".join(data.names[k] for k in sel[q1 < -tol_E * math.sqrt(2.0)]))
-    if rearr:
+    if _rearranged(ev, sigma_ref, asymmetry_tol):
         flags.append("rearrangement")
 
     ti, defect = _ti_projection(C)
     return ProbeResult(
-        C=C, components=comp, full=full_d, ti=ti, symmetry_defect=defect, condition=cond,
-        error=dict(zip(ORTHO9, map(float, err))),
-        error_parts={"third_order": dict(zip(ORTHO9, map(float, e_third))),
-                     "residual": dict(zip(ORTHO9, map(float, e_res))),
-                     "noise": dict(zip(ORTHO9, map(float, e_noise)))},
+        C=C, components={nm: float(C[i, j]) for nm, (i, j) in zip(ORTHO9, _ORTHO9_IJ)},
+        full=({nm: float(C[i, j]) for nm, (i, j) in zip(FULL21, FULL21_IJ)}
+              if unknowns == "full21" else {}),
+        ti=ti, symmetry_defect=defect, condition=lin.condition(), error=_ortho_dict(err),
+        error_parts={"third_order": _ortho_dict(e_third), "residual": _ortho_dict(e_res),
+                     "noise": _ortho_dict(e_noise)},
         sigma=np.asarray(sig, float), sigma_known=np.asarray(known, bool), sigma_source=source,
         sigma_wall=sigma_wall, sigma_mismatch=mismatch, flags=tuple(flags), scheme=scheme,
-        unknowns=names, n_equations=m_eq, magnitude=hmax, notes=tuple(notes))
+        unknowns=names, n_equations=lin.A.shape[0], magnitude=float(np.abs(data.de).max()),
+        notes=tuple(notes))
 
 
 # --- synthetic energies (tests, the magnitude study) ----------------------------------
