@@ -1,10 +1,10 @@
-"""The compaction driver reproduces the records of the drivers it replaced.
+"""The compaction driver reproduces the kept records (tests/data/records/README.md).
 
 tests/data/records/<scene>/<engine>/ holds the tables and meta.json of tiny (gma.pma and
-YADE) and demo (gma.pma) made by the two engine-specific drivers before gma.compaction; the
-current driver made records equal to them in every column but the seconds (and meta.json but
-its timings).  tiny with gma.pma is rerun here; tests/record_compare.py says how to rerun the
-others.
+YADE) and demo (gma.pma): tiny/yade made by the engine-specific driver before gma.compaction,
+the pma records by the current code (the driver reproduced the former pma records exactly
+before the minimisers' own dot product changed their round-off).  tiny with gma.pma is rerun
+here; tests/record_compare.py says how to rerun the others.
 """
 from __future__ import annotations
 
