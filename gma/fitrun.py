@@ -117,68 +117,59 @@ def _probe_point(rows: pd.DataFrame, step_row, scheme, energy_noise, contacts=No
         return None, [f"probe rows unusable: {first}; {exc}"]
 
 
-def fit_row(step_row, rows: pd.DataFrame | None, scheme=None, contacts=None,
-            energy_noise: float = DEFAULT_ENERGY_NOISE, shear_mode: str = "tilt",
-            C_hessian: np.ndarray | None = None) -> tuple[dict, list]:
-    """One fit.csv row (dict) for a probe point, and notes (list of str).
+def _no_probe_columns(probe_scheme: str) -> dict:
+    """The probe columns of a point that has no probe stiffness."""
+    return {"symmetry_defect": 0.0, "probe_condition": 0.0, "probe_scheme": probe_scheme,
+            "stress_mismatch": 0.0, **{f"sigma{lab}_probe": 0.0 for lab in VOIGT_LABELS}}
 
-    With ``rows`` None and ``C_hessian`` (6, 6) Pa given (a gma.pma record with
-    pma.probes = 'hessian': tangent.csv, no probes), the exact tangent is what is
-    fitted: flag 'hessian_tangent', probe_scheme 'hessian', measurement errors 0.
-    """
-    out: dict = {"step": int(step_row["step"]), "eps33": float(step_row["eps33"]),
-                 "rel_density": float(step_row["rel_density"])}
-    flags: list[str] = []
-    if rows is None:
-        pr, notes = None, []
-    else:
-        pr, notes = _probe_point(rows, step_row, scheme, energy_noise, contacts, shear_mode)
-    if pr is None and C_hessian is not None:
-        C = np.asarray(C_hessian, dtype=float)
-        flags.append("hessian_tangent")
-        if not C.any():
-            flags.append("no_load_bearing")
-        # exact for this packing, but one packing is one sample: its own TI defect is the
-        # estimate of its sample noise (gma.stats)
-        meas_sd = stats.symmetry_sd(_components(C))
-        source = "symmetry_defect"
-        res = fit(C, sd=meas_sd)
-        probe_extra = {"symmetry_defect": 0.0, "probe_condition": 0.0, "probe_scheme": "hessian",
-                       "stress_mismatch": 0.0,
-                       **{f"sigma{lab}_probe": 0.0 for lab in VOIGT_LABELS}}
-    elif pr is None:
-        flags += ["probe_error", "no_load_bearing"]
-        C = np.zeros((6, 6))
-        meas_sd = {k: 0.0 for k in ORTHO9}
-        source = "none"
-        res = fit(C)
-        probe_extra = {"symmetry_defect": 0.0, "probe_condition": 0.0, "probe_scheme": "",
-                       "stress_mismatch": 0.0,
-                       **{f"sigma{lab}_probe": 0.0 for lab in VOIGT_LABELS}}
-    else:
-        flags += list(pr.flags)
-        if scheme is not None and pr.scheme != scheme and "central_incomplete" not in flags:
-            # the record's scheme could not be used (e.g. a central record that lost its
-            # '-' rows): the point stands on another scheme, and says so
-            flags.append("central_incomplete" if scheme == "central" else "scheme_fallback")
-        C = pr.C
-        # the probes' own numerical error and the sample noise of the packing, independent
-        defect = stats.symmetry_sd(_components(C))
-        meas_sd = {k: math.hypot(float(pr.error[k]), defect[k]) for k in ORTHO9}
-        source = "probe_error+symmetry_defect"
-        res = fit(pr, sd=meas_sd)
-        probe_extra = {"symmetry_defect": pr.symmetry_defect, "probe_condition": pr.condition,
-                       "probe_scheme": pr.scheme, "stress_mismatch": pr.sigma_mismatch,
-                       **{f"sigma{lab}_probe": float(pr.sigma[i]) if pr.sigma_known[i] else 0.0
-                          for i, lab in enumerate(VOIGT_LABELS)}}
-    out.update(_components(C))
+
+def _hessian_measurement(C_hessian, flags: list):
+    """(C, sd, source, fit, probe columns) of a point fitted to its exact Hessian tangent."""
+    C = np.asarray(C_hessian, dtype=float)
+    flags.append("hessian_tangent")
+    if not C.any():
+        flags.append("no_load_bearing")
+    # exact for this packing, but one packing is one sample: its own TI defect is the
+    # estimate of its sample noise (gma.stats)
+    meas_sd = stats.symmetry_sd(_components(C))
+    return C, meas_sd, "symmetry_defect", fit(C, sd=meas_sd), _no_probe_columns("hessian")
+
+
+def _unusable_measurement(flags: list):
+    """(C, sd, source, fit, probe columns) of a point whose probe rows no scheme accepts."""
+    flags += ["probe_error", "no_load_bearing"]
+    C = np.zeros((6, 6))
+    return C, {k: 0.0 for k in ORTHO9}, "none", fit(C), _no_probe_columns("")
+
+
+def _probe_measurement(pr, scheme, flags: list):
+    """(C, sd, source, fit, probe columns) of a point's probe stiffness."""
+    flags += list(pr.flags)
+    if scheme is not None and pr.scheme != scheme and "central_incomplete" not in flags:
+        # the record's scheme could not be used (e.g. a central record that lost its
+        # '-' rows): the point stands on another scheme, and says so
+        flags.append("central_incomplete" if scheme == "central" else "scheme_fallback")
+    C = pr.C
+    # the probes' own numerical error and the sample noise of the packing, independent
+    defect = stats.symmetry_sd(_components(C))
+    meas_sd = {k: math.hypot(float(pr.error[k]), defect[k]) for k in ORTHO9}
+    probe_extra = {"symmetry_defect": pr.symmetry_defect, "probe_condition": pr.condition,
+                   "probe_scheme": pr.scheme, "stress_mismatch": pr.sigma_mismatch,
+                   **{f"sigma{lab}_probe": float(pr.sigma[i]) if pr.sigma_known[i] else 0.0
+                      for i, lab in enumerate(VOIGT_LABELS)}}
+    return C, meas_sd, "probe_error+symmetry_defect", fit(pr, sd=meas_sd), probe_extra
+
+
+def _fit_columns(res, C: np.ndarray, meas_sd: dict, source: str) -> dict:
+    """The columns of a fit result, from the parameters to the correlations, in table order
+    (``flags`` holds its place, filled in last)."""
+    out: dict = dict(_components(C))
     for p in PARAM_NAMES:
         out[p] = res.params[p]
     for k in ORTHO9:
         out["fit_" + k] = res.fitted[k]
     for k in ORTHO9:
         out["err_" + k] = res.rel_error[k]
-    flags += list(res.flags)
     out["flags"] = ""
     for p in PARAM_NAMES:
         out["sd_" + p] = res.sd[p]
@@ -204,19 +195,56 @@ def fit_row(step_row, rows: pd.DataFrame | None, scheme=None, contacts=None,
     for i, p in enumerate(PARAM_NAMES):
         for j in range(i + 1, len(PARAM_NAMES)):
             out[f"corr_{p}_{PARAM_NAMES[j]}"] = float(res.corr[i, j])
-    out.update(probe_extra)
-    out["volume"] = float(step_row["volume"])
-    out["energy"] = float(step_row["energy"])
-    if contacts is not None:
-        est = micro.estimate(contacts, float(step_row["volume"]))
-        if any(isinstance(v, float) and math.isnan(v) for v in est.values()):
-            flags.append("micro_none")
-        for k, v in est.items():
-            out["micro_" + k] = 0.0 if not math.isfinite(float(v)) else float(v)
+    return out
+
+
+def _micro_columns(contacts, volume: float, flags: list) -> dict:
+    """The ``micro_`` columns of gma.micro.estimate (0 where undefined, flag 'micro_none')."""
+    est = micro.estimate(contacts, volume)
+    if any(isinstance(v, float) and math.isnan(v) for v in est.values()):
+        flags.append("micro_none")
+    return {"micro_" + k: 0.0 if not math.isfinite(float(v)) else float(v)
+            for k, v in est.items()}
+
+
+def _zero_nonfinite(out: dict, flags: list) -> None:
+    """Every non-finite float of ``out`` set to 0, each named by a 'nonfinite:' flag."""
     for k, v in list(out.items()):
         if isinstance(v, (float, np.floating)) and not math.isfinite(v):
             out[k] = 0.0
             flags.append(f"nonfinite:{k}")
+
+
+def fit_row(step_row, rows: pd.DataFrame | None, scheme=None, contacts=None,
+            energy_noise: float = DEFAULT_ENERGY_NOISE, shear_mode: str = "tilt",
+            C_hessian: np.ndarray | None = None) -> tuple[dict, list]:
+    """One fit.csv row (dict) for a probe point, and notes (list of str).
+
+    With ``rows`` None and ``C_hessian`` (6, 6) Pa given (a gma.pma record with
+    pma.probes = 'hessian': tangent.csv, no probes), the exact tangent is what is
+    fitted: flag 'hessian_tangent', probe_scheme 'hessian', measurement errors 0.
+    """
+    out: dict = {"step": int(step_row["step"]), "eps33": float(step_row["eps33"]),
+                 "rel_density": float(step_row["rel_density"])}
+    flags: list[str] = []
+    if rows is None:
+        pr, notes = None, []
+    else:
+        pr, notes = _probe_point(rows, step_row, scheme, energy_noise, contacts, shear_mode)
+    if pr is None and C_hessian is not None:
+        C, meas_sd, source, res, probe_extra = _hessian_measurement(C_hessian, flags)
+    elif pr is None:
+        C, meas_sd, source, res, probe_extra = _unusable_measurement(flags)
+    else:
+        C, meas_sd, source, res, probe_extra = _probe_measurement(pr, scheme, flags)
+    out.update(_fit_columns(res, C, meas_sd, source))
+    flags += list(res.flags)
+    out.update(probe_extra)
+    out["volume"] = float(step_row["volume"])
+    out["energy"] = float(step_row["energy"])
+    if contacts is not None:
+        out.update(_micro_columns(contacts, float(step_row["volume"]), flags))
+    _zero_nonfinite(out, flags)
     out["flags"] = ";".join(dict.fromkeys(flags))
     return out, notes + list(getattr(pr, "notes", ()))
 
