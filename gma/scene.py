@@ -250,6 +250,13 @@ SCHEMA: dict[str, dict[str, Field]] = {
                                         "max_iterations is recorded as not converged (at the jamming "
                                         "transition, where nothing converges fast, this bounds the "
                                         "cost of a step).", _positive_int),
+        "first_order_stall": Field(int, 0,
+                                   "L-BFGS evaluations after which a first-order phase whose "
+                                   "residual has not fallen tenfold hands over to Newton (0: "
+                                   "never). Off: measured faster where L-BFGS creeps towards the "
+                                   "unjammed floor, slower or unconverged where an increment "
+                                   "rearranges the packing (benchmarks/bench_jamming_steps.py).",
+                                   _non_negative_int),
         "first_order": Field(str, "lbfgs",
                              "First-order method of those phases: 'lbfgs' (gma.pma.minimize's own "
                              "L-BFGS), 'scipy-lbfgsb' (scipy's L-BFGS-B, 3-5x dearer per "

@@ -114,7 +114,8 @@ def relax_state(system: System, x, scene, volume: float):
 def first_order_options(scene) -> dict:
     """The scene's first-order budget and method, as minimize() takes them."""
     return {"first_order_iterations": scene.pma.first_order_iterations,
-            "first_order": scene.pma.first_order}
+            "first_order": scene.pma.first_order,
+            "first_order_stall": scene.pma.first_order_stall}
 
 
 # Energy noise of a converged relaxation relative to E0 (round-off and the
