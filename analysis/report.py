@@ -947,21 +947,8 @@ def _flags_section(doc: Doc, sr: SceneRuns):
         doc.ul(items)
 
 
-# --------------------------------------------------------------------------
-# The report
-# --------------------------------------------------------------------------
-def build_report(scene: str, runs=("runs",), out="reports") -> dict:
-    """Write <out>/<scene>/report.md, report.html and the PNG figures.
-
-    Returns {'md': path, 'html': path, 'figures': {name: path}, 'claims': [...],
-    'missing': [sentences]}.
-    """
-    t0 = time.perf_counter()
-    out_dir = Path(out) / scene
-    out_dir.mkdir(parents=True, exist_ok=True)
-    sr = load_scene(scene, runs, out)
-    figures: dict = {}
-    doc = Doc()
+def _opening(doc: Doc, scene: str, sr: SceneRuns) -> list:
+    """Title, provenance and what is missing; returns the missing-record sentences."""
     doc.h(1, f"GMA cross-validation report: scene `{scene}`")
     doc.p(f"Made {time.strftime('%Y-%m-%d %H:%M:%S %z')} by `python -m analysis report {scene}` "
           f"from {', '.join(f'`{r}`' for r in sr.member_names)}. YADE DEM and the in-house "
@@ -976,93 +963,127 @@ def build_report(scene: str, runs=("runs",), out="reports") -> dict:
             if not r.has_record:
                 doc.p(f"**The {r.label} run record is missing** ({r.run_dir}); this report "
                       f"shows the other engine only.")
-    head = Doc()
-    _scene_section(head, sr)
-    body = Doc()
-    st = scene_statistics(sr, ENGINES)
-    answer = Doc()
-    claim_result = _claims_section(answer, sr, st)
-    _answer_headline(answer, sr, st)
+    return missing
 
-    body.h(2, "Figures")
-    paths, probes = _stress_frames(sr)
-    b_stress, b_stiff, b_params = _bands(sr)
-    fits = {e: r.fit for e, r in sr.engines.items() if r.has_fit}
 
-    eng, stages = _packing_stages(sr)
+@dataclass
+class _FigureContext:
+    """What the figure sections share: the runs, their statistics and bands, the fit
+    tables, where the PNGs go and the figures made so far (name -> path)."""
+
+    sr: SceneRuns
+    st: dict
+    out_dir: Path
+    figures: dict
+    paths: dict
+    probes: dict
+    bands: tuple
+    fits: dict
+
+    def path(self, name: str) -> Path:
+        return self.out_dir / FIGURE_FILES[name]
+
+
+def _packing_figure(body: Doc, fc: _FigureContext) -> None:
+    eng, stages = _packing_stages(fc.sr)
     body.h(3, "The packing (paper Fig. 2)")
-    if stages:
-        figures["packing"] = figs.fig_packing(stages, out_dir / FIGURE_FILES["packing"],
-                                              f"The packing ({sr.engines[eng].label})")
-        body.fig(figures["packing"], f"The packing ({sr.engines[eng].label}) at the recorded "
-                 f"contact steps nearest the paper's stages (eps33 = 0, 0.26 and the end): 3-D "
-                 f"view and a slice through the box centre, coloured by contacts per particle.")
-    else:
+    if not stages:
         body.p("No contact files (`contacts/step_NNNN.npz`) in either record.")
+        return
+    label = fc.sr.engines[eng].label
+    fc.figures["packing"] = figs.fig_packing(stages, fc.path("packing"), f"The packing ({label})")
+    body.fig(fc.figures["packing"], f"The packing ({label}) at the recorded "
+             f"contact steps nearest the paper's stages (eps33 = 0, 0.26 and the end): 3-D "
+             f"view and a slice through the box centre, coloured by contacts per particle.")
 
+
+def _stress_figure(body: Doc, fc: _FigureContext) -> None:
     body.h(3, "Axial stress: walls and energy (paper Fig. 3)")
-    if paths:
-        figures["stress"] = figs.fig_stress(paths, probes, out_dir / FIGURE_FILES["stress"],
-                                            b_stress)
-        body.fig(figures["stress"], "sigma_33 from the wall forces (solid), from the '33' probe "
-                 "energies (symbols: central (E+ - E-) / (V_t 2h), or one-sided (E+ - E_t) / "
-                 "(V_t h)), and from the energy along the path, dE/deps33 / V0 (dotted; "
-                 "nominal eps33, so the work conjugate is the energy over the initial volume).")
-    else:
+    if not fc.paths:
         body.p("No run record: no stress figure.")
+        return
+    fc.figures["stress"] = figs.fig_stress(fc.paths, fc.probes, fc.path("stress"), fc.bands[0])
+    body.fig(fc.figures["stress"], "sigma_33 from the wall forces (solid), from the '33' probe "
+             "energies (symbols: central (E+ - E-) / (V_t 2h), or one-sided (E+ - E_t) / "
+             "(V_t h)), and from the energy along the path, dE/deps33 / V0 (dotted; "
+             "nominal eps33, so the work conjugate is the energy over the initial volume).")
 
+
+def _fit_figures(body: Doc, answer: Doc, fc: _FigureContext) -> None:
+    """Fig. 4 (stiffness) and Fig. 6 (distributions) in the evidence, Fig. 5 (the
+    parameters) in the answer."""
     body.h(3, "Stiffness and the GMA fit (paper Fig. 4)")
-    if fits:
-        figures["stiffness"] = figs.fig_stiffness(fits, out_dir / FIGURE_FILES["stiffness"],
-                                                  b_stiff, members=_member_fits(st))
-        body.fig(figures["stiffness"], "The nine stiffness components from the probes (lines; "
-                 "solid YADE, dashed pma) and from the fitted GMA parameters (symbols). "
-                 + _band_caption(st))
-        figures["params"] = figs.fig_params(fits, out_dir / FIGURE_FILES["params"], b_params,
-                                            members=_member_fits(st))
-        answer.h(3, "The GMA parameters (paper Fig. 5)")
-        answer.fig(figures["params"], "The five fitted GMA parameters against eps33 (top) and "
-                   "relative density (bottom). " + _band_caption(st))
-        stages_d = _distribution_stages(sr)
-        body.h(3, "The directional distributions (paper Fig. 6)")
-        if stages_d:
-            figures["distributions"] = figs.fig_distributions(
-                stages_d, out_dir / FIGURE_FILES["distributions"])
-            body.fig(figures["distributions"], "xi' (left) and xi (right) in a meridian plane "
-                     "(angle from the compaction axis, up) at the first, middle and densest "
-                     "probe point; dotted: the isotropic 1/(4 pi).")
-        else:
-            body.p("The fit tables lack a20, a40 or a20p.")
-    else:
+    if not fc.fits:
         body.p("No fit table (`runs/<scene>/<engine>/fit.csv`, `make fit`): no stiffness, "
                "parameter or distribution figures.")
-
-    body.h(3, "YADE against the in-house engine")
-    if paths:
-        steps = {e: sr.engines[e].steps for e in ENGINES if sr.engines[e].has_record}
-        figures["engines"] = figs.fig_engines(steps, {e: fits.get(e) for e in ENGINES},
-                                              out_dir / FIGURE_FILES["engines"])
-        body.fig(figures["engines"], "Both engines: wall stress, coordination, four stiffness "
-                 "components, and the relative difference of all nine at common probe points.")
-    _engine_table(body, sr)
-
-    body.h(3, "Fitted against contact-measured parameters")
-    if fits:
-        figures["micro"] = figs.fig_micro(fits, out_dir / FIGURE_FILES["micro"])
-        body.fig(figures["micro"], "Fitted parameters (lines, band: sd) against the estimates "
-                 "from the contact lists (`micro_` columns of fit.csv; bars: standard error).")
-        _micro_table(body, sr)
+        return
+    _, b_stiff, b_params = fc.bands
+    fc.figures["stiffness"] = figs.fig_stiffness(fc.fits, fc.path("stiffness"), b_stiff,
+                                                 members=_member_fits(fc.st))
+    body.fig(fc.figures["stiffness"], "The nine stiffness components from the probes (lines; "
+             "solid YADE, dashed pma) and from the fitted GMA parameters (symbols). "
+             + _band_caption(fc.st))
+    fc.figures["params"] = figs.fig_params(fc.fits, fc.path("params"), b_params,
+                                           members=_member_fits(fc.st))
+    answer.h(3, "The GMA parameters (paper Fig. 5)")
+    answer.fig(fc.figures["params"], "The five fitted GMA parameters against eps33 (top) and "
+               "relative density (bottom). " + _band_caption(fc.st))
+    stages_d = _distribution_stages(fc.sr)
+    body.h(3, "The directional distributions (paper Fig. 6)")
+    if stages_d:
+        fc.figures["distributions"] = figs.fig_distributions(stages_d, fc.path("distributions"))
+        body.fig(fc.figures["distributions"], "xi' (left) and xi (right) in a meridian plane "
+                 "(angle from the compaction axis, up) at the first, middle and densest "
+                 "probe point; dotted: the isotropic 1/(4 pi).")
     else:
-        body.p("No fit table: no comparison.")
+        body.p("The fit tables lack a20, a40 or a20p.")
 
+
+def _engines_figure(body: Doc, fc: _FigureContext) -> None:
+    body.h(3, "YADE against the in-house engine")
+    if fc.paths:
+        sr = fc.sr
+        steps = {e: sr.engines[e].steps for e in ENGINES if sr.engines[e].has_record}
+        fc.figures["engines"] = figs.fig_engines(steps, {e: fc.fits.get(e) for e in ENGINES},
+                                                 fc.path("engines"))
+        body.fig(fc.figures["engines"], "Both engines: wall stress, coordination, four "
+                 "stiffness components, and the relative difference of all nine at common "
+                 "probe points.")
+    _engine_table(body, fc.sr)
+
+
+def _micro_figure(body: Doc, fc: _FigureContext) -> None:
+    body.h(3, "Fitted against contact-measured parameters")
+    if not fc.fits:
+        body.p("No fit table: no comparison.")
+        return
+    fc.figures["micro"] = figs.fig_micro(fc.fits, fc.path("micro"))
+    body.fig(fc.figures["micro"], "Fitted parameters (lines, band: sd) against the estimates "
+             "from the contact lists (`micro_` columns of fit.csv; bars: standard error).")
+    _micro_table(body, fc.sr)
+
+
+def _affine_figure(body: Doc, fc: _FigureContext) -> None:
     body.h(3, "Affine against relaxed stiffness")
-    tangent = sr.engines["pma"].tangent
-    if figs.affine_sources(tangent, fits):
-        figures["affine"] = figs.fig_affine(tangent, fits, out_dir / FIGURE_FILES["affine"])
-        body.fig(figures["affine"], "Affine stiffness (dashed: pma tangent.csv `affine_`, or the "
-                 "contact sum `micro_<C>_affine`) against the relaxed one (solid: the exact "
-                 "Hessian tangent `hess_`, or the probe stiffness).")
-    _affine_table(body, sr)
+    tangent = fc.sr.engines["pma"].tangent
+    if figs.affine_sources(tangent, fc.fits):
+        fc.figures["affine"] = figs.fig_affine(tangent, fc.fits, fc.path("affine"))
+        body.fig(fc.figures["affine"], "Affine stiffness (dashed: pma tangent.csv `affine_`, "
+                 "or the contact sum `micro_<C>_affine`) against the relaxed one (solid: the "
+                 "exact Hessian tangent `hess_`, or the probe stiffness).")
+    _affine_table(body, fc.sr)
+
+
+def _evidence(body: Doc, answer: Doc, scene: str, runs, fc: _FigureContext) -> None:
+    """The figures and the sections after them, in report order."""
+    sr, st, out_dir, figures = fc.sr, fc.st, fc.out_dir, fc.figures
+    body.h(2, "Figures")
+    _packing_figure(body, fc)
+    _stress_figure(body, fc)
+    _fit_figures(body, answer, fc)
+    _engines_figure(body, fc)
+    _micro_figure(body, fc)
+    _affine_figure(body, fc)
 
     from analysis import shear_modes     # issue 8: tilt against slide shear probes
     figures.update(shear_modes.section(body, scene, runs, out_dir))
@@ -1078,6 +1099,36 @@ def build_report(scene: str, runs=("runs",), out="reports") -> dict:
         figures["pareto"] = pareto
     _flags_section(body, sr)
 
+
+# --------------------------------------------------------------------------
+# The report
+# --------------------------------------------------------------------------
+def build_report(scene: str, runs=("runs",), out="reports") -> dict:
+    """Write <out>/<scene>/report.md, report.html and the PNG figures.
+
+    Returns {'md': path, 'html': path, 'figures': {name: path}, 'claims': [...],
+    'missing': [sentences]}.
+    """
+    t0 = time.perf_counter()
+    out_dir = Path(out) / scene
+    out_dir.mkdir(parents=True, exist_ok=True)
+    sr = load_scene(scene, runs, out)
+    doc = Doc()
+    missing = _opening(doc, scene, sr)
+    head = Doc()
+    _scene_section(head, sr)
+    body = Doc()
+    st = scene_statistics(sr, ENGINES)
+    answer = Doc()
+    claim_result = _claims_section(answer, sr, st)
+    _answer_headline(answer, sr, st)
+
+    paths, probes = _stress_frames(sr)
+    fc = _FigureContext(sr=sr, st=st, out_dir=out_dir, figures={}, paths=paths, probes=probes,
+                        bands=_bands(sr),
+                        fits={e: r.fit for e, r in sr.engines.items() if r.has_fit})
+    _evidence(body, answer, scene, runs, fc)
+
     seconds = time.perf_counter() - t0
     # the answer first (claims, headline numbers, Fig. 5), then the evidence, then bookkeeping
     doc.blocks += answer.blocks
@@ -1089,5 +1140,5 @@ def build_report(scene: str, runs=("runs",), out="reports") -> dict:
     html_path = out_dir / "report.html"
     md_path.write_text(to_markdown(doc))
     html_path.write_text(to_html(doc, f"GMA report: {scene}"))
-    return {"md": md_path, "html": html_path, "figures": figures, "claims": claim_result,
+    return {"md": md_path, "html": html_path, "figures": fc.figures, "claims": claim_result,
             "missing": missing}
