@@ -105,7 +105,7 @@ from gma import model
 from gma.distribution import (A20P_BOUNDS, TI_CORNER, ti_argmin, ti_fabric_from_free,
                               ti_free_from_fabric, ti_gauge, ti_min)
 from gma.conventions import ORTHO9, VOIGT_INDEX
-from gma.tensors import stiffness_to_compliance, ti_projection, ti_stiffness
+from gma.tensors import Stiffness, stiffness_to_compliance, ti_projection, ti_stiffness
 
 TI5 = ("C11", "C33", "C44", "C12", "C13")
 TI6 = TI5 + ("C66",)
@@ -212,11 +212,8 @@ def measured(C, sd=None) -> Measured:
             sd = C.error
         C = C.C
     if isinstance(C, dict):
-        M = np.zeros((6, 6))
         if all(k in C for k in ORTHO9):
-            for k in ORTHO9:
-                i, j = VOIGT_INDEX[k]
-                M[i, j] = M[j, i] = float(C[k])
+            M = Stiffness.from_components({k: C[k] for k in ORTHO9}).voigt
         elif all(k in C for k in TI5):
             M = ti_stiffness(*(float(C[k]) for k in TI5))
         else:
@@ -782,17 +779,12 @@ def _fitted_and_errors(theta, meas: Measured, method: str, floor: float):
     """(fitted, rel_error) of the model at ``theta``: the ORTHO9 and TI6 components, and
     (fit - measured) / max(|measured|, floor) against the measured C (ORTHO9) and its TI
     projection (``ti_`` keys)."""
-    Cfit = model_stiffness(theta, method)
-    fitted = {k: float(Cfit[VOIGT_INDEX[k]]) for k in ORTHO9}
-    rel_err = {}
-    for k in TI6:
-        fv = float(Cfit[VOIGT_INDEX[k]])
-        rel_err[k] = (fv - meas.ti[k]) / max(abs(meas.ti[k]), floor)
-    fitted_ti = {k: float(Cfit[VOIGT_INDEX[k]]) for k in TI6}
-    rel_err_o = {}
-    for k in ORTHO9:
-        mv = float(meas.C[VOIGT_INDEX[k]])
-        rel_err_o[k] = (fitted[k] - mv) / max(abs(mv), floor)
+    Cfit = Stiffness(model_stiffness(theta, method))
+    fitted = Cfit.components(ORTHO9)
+    fitted_ti = Cfit.components(TI6)
+    rel_err = {k: (fitted_ti[k] - meas.ti[k]) / max(abs(meas.ti[k]), floor) for k in TI6}
+    mv = Stiffness(meas.C).components(ORTHO9)
+    rel_err_o = {k: (fitted[k] - mv[k]) / max(abs(mv[k]), floor) for k in ORTHO9}
     return ({**fitted, **fitted_ti},
             {**rel_err_o, **{f"ti_{k}": v for k, v in rel_err.items()}})
 
@@ -983,8 +975,8 @@ def _empty(meas: Measured, names, flags, floor: float | None = None) -> FitResul
         rel = {k: 0.0 for k in ORTHO9}
         rel.update({f"ti_{k}": 0.0 for k in TI6})
     else:
-        rel = {k: -float(meas.C[VOIGT_INDEX[k]]) / max(abs(float(meas.C[VOIGT_INDEX[k]])), floor)
-               for k in ORTHO9}
+        mv = Stiffness(meas.C).components(ORTHO9)
+        rel = {k: -mv[k] / max(abs(mv[k]), floor) for k in ORTHO9}
         rel.update({f"ti_{k}": -meas.ti[k] / max(abs(meas.ti[k]), floor) for k in TI6})
     return FitResult(
         params=z, measured=dict(meas.ti), fitted=fitted, rel_error=rel,

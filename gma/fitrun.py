@@ -60,9 +60,10 @@ import numpy as np
 import pandas as pd
 
 from gma import geometry, micro, stats
-from gma.conventions import ORTHO9, VOIGT_INDEX, VOIGT_LABELS
+from gma.conventions import ORTHO9, VOIGT_LABELS
 from gma.fit import PARAM_NAMES, TI6, determined_combinations, fit
 from gma.probes import DEFAULT_ENERGY_NOISE, stiffness_from_probes
+from gma.tensors import Stiffness
 
 INF_CONDITION = 1e300
 
@@ -131,7 +132,7 @@ def _hessian_measurement(C_hessian, flags: list):
         flags.append("no_load_bearing")
     # exact for this packing, but one packing is one sample: its own TI defect is the
     # estimate of its sample noise (gma.stats)
-    meas_sd = stats.symmetry_sd(_components(C))
+    meas_sd = stats.symmetry_sd(Stiffness(C).components())
     return C, meas_sd, "symmetry_defect", fit(C, sd=meas_sd), _no_probe_columns("hessian")
 
 
@@ -151,7 +152,7 @@ def _probe_measurement(pr, scheme, flags: list):
         flags.append("central_incomplete" if scheme == "central" else "scheme_fallback")
     C = pr.C
     # the probes' own numerical error and the sample noise of the packing, independent
-    defect = stats.symmetry_sd(_components(C))
+    defect = stats.symmetry_sd(Stiffness(C).components())
     meas_sd = {k: math.hypot(float(pr.error[k]), defect[k]) for k in ORTHO9}
     probe_extra = {"symmetry_defect": pr.symmetry_defect, "probe_condition": pr.condition,
                    "probe_scheme": pr.scheme, "stress_mismatch": pr.sigma_mismatch,
@@ -163,7 +164,7 @@ def _probe_measurement(pr, scheme, flags: list):
 def _fit_columns(res, C: np.ndarray, meas_sd: dict, source: str) -> dict:
     """The columns of a fit result, from the parameters to the correlations, in table order
     (``flags`` holds its place, filled in last)."""
-    out: dict = dict(_components(C))
+    out: dict = dict(Stiffness(C).components())
     for p in PARAM_NAMES:
         out[p] = res.params[p]
     for k in ORTHO9:
@@ -185,7 +186,7 @@ def _fit_columns(res, C: np.ndarray, meas_sd: dict, source: str) -> dict:
     out["undetermined"] = "; ".join(f"{c['text']} ({c['sd']:.2g})" for c in combos
                                     if not c["fixed"] and math.isfinite(c["sd"]))
     out["uncertainty_source"] = source if res.uncertainty_source != "none" else "none"
-    noise = stats.symmetry_noise(_components(C))
+    noise = stats.symmetry_noise(Stiffness(C).components())
     out["symmetry_noise"] = noise if math.isfinite(noise) else 0.0
     out.update({"exact": int(res.exact), "n_exact": res.n_exact, "objective": res.objective,
                 "condition": res.condition if math.isfinite(res.condition) else INF_CONDITION,
@@ -295,11 +296,6 @@ def fit_record(record, energy_noise: float = DEFAULT_ENERGY_NOISE,
         table.loc[missing, "flags"] = [";".join(filter(None, (f, "micro_missing")))
                                        for f in table.loc[missing, "flags"]]
     return table.reset_index(drop=True)
-
-
-def _components(C: np.ndarray) -> dict:
-    """ORTHO9 -> Pa of a (6, 6) Voigt C."""
-    return {k: float(C[VOIGT_INDEX[k]]) for k in ORTHO9}
 
 
 def tangent_matrix(row) -> np.ndarray:

@@ -101,7 +101,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from gma.conventions import ORTHO9, PROBE_SETS, STRAIN_COLUMNS, VOIGT_INDEX, probe_signs
-from gma.tensors import ti_projection
+from gma.tensors import Stiffness
 
 # --- names -------------------------------------------------------------------
 
@@ -182,7 +182,7 @@ def _sigma_voigt(sigma):
 
 def _ti_projection(C: np.ndarray):
     """(dict of C11, C33, C44, C12, C13, C66, relative symmetry defect) via gma.tensors."""
-    t = ti_projection(C)
+    t = Stiffness(C).ti()
     ti = {"C11": t.C11, "C33": t.C33, "C44": t.C44, "C12": t.C12, "C13": t.C13, "C66": t.C66}
     return {k: float(v) for k, v in ti.items()}, float(t.defect)
 
@@ -764,7 +764,7 @@ def stiffness_from_probes(probes, E0: float, V: float, sigma=None, *, scheme: st
 
     ti, defect = _ti_projection(C)
     return ProbeResult(
-        C=C, components={nm: float(C[i, j]) for nm, (i, j) in zip(ORTHO9, _ORTHO9_IJ)},
+        C=C, components=Stiffness(C).components(),
         full=({nm: float(C[i, j]) for nm, (i, j) in zip(FULL21, FULL21_IJ)}
               if unknowns == "full21" else {}),
         ti=ti, symmetry_defect=defect, condition=lin.condition(), error=_ortho_dict(err),

@@ -39,7 +39,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gma.conventions import VOIGT_ORDER
+from gma.conventions import ORTHO9, VOIGT_INDEX, VOIGT_ORDER
 
 #: Voigt weight of each index pair in the Frobenius norm: 1 for normal, 2 for shear.
 VOIGT_WEIGHTS = np.array([1.0, 1.0, 1.0, 2.0, 2.0, 2.0])
@@ -234,6 +234,50 @@ def ti_project_matrix(m: np.ndarray, kind: str = "stiffness") -> np.ndarray:
     if kind == "stiffness":
         return c.matrix()
     return ti_compliance(c.C11, c.C33, c.C44, c.C12, c.C13)
+
+
+class Stiffness:
+    """A stiffness as its (6, 6) Voigt matrix ``voigt`` (Pa; tensor components, C44 = C2323;
+    rows and columns in VOIGT_ORDER), with its components by name (ORTHO9, as
+    ``VOIGT_INDEX`` places them), its TI projection and its symmetry defect."""
+
+    __slots__ = ("voigt",)
+
+    def __init__(self, voigt):
+        v = np.asarray(voigt, dtype=float)
+        if v.shape != (6, 6):
+            raise ValueError(f"expected a (6, 6) Voigt matrix, got shape {v.shape}")
+        self.voigt = v
+
+    @classmethod
+    def from_components(cls, values: dict) -> "Stiffness":
+        """The symmetric matrix with the named components (VOIGT_INDEX names), 0 elsewhere."""
+        v = np.zeros((6, 6))
+        for name, value in values.items():
+            i, j = VOIGT_INDEX[name]
+            v[i, j] = v[j, i] = float(value)
+        return cls(v)
+
+    def __getitem__(self, name: str) -> float:
+        """One component by name, e.g. ``C["C44"]`` (Pa)."""
+        return float(self.voigt[VOIGT_INDEX[name]])
+
+    def components(self, names=ORTHO9) -> dict[str, float]:
+        """name -> Pa of ``names`` (default the nine orthotropic components)."""
+        return {k: self[k] for k in names}
+
+    def ti(self) -> TIConstants:
+        """The orthogonal projection onto TI about axis 3 (:func:`ti_projection`)."""
+        return ti_projection(self.voigt)
+
+    @property
+    def symmetry_defect(self) -> float:
+        """||C - P(C)|| / ||C|| in the 4th-order Frobenius norm (0 for C = 0)."""
+        return self.ti().defect
+
+    def tensor(self) -> np.ndarray:
+        """(3, 3, 3, 3) with both minor symmetries filled in."""
+        return voigt_to_stiffness(self.voigt)
 
 
 def rotation_about_axis3(angle: float) -> np.ndarray:

@@ -141,3 +141,23 @@ def test_compliance_projection_matches_tensor_projection():
     assert T.ti_projection(ti_s, kind="compliance").defect < TOL
     with pytest.raises(ValueError):
         T.ti_projection(s, kind="bogus")
+
+
+def test_stiffness_names_its_components_and_projects_onto_ti():
+    from gma.conventions import ORTHO9, VOIGT_INDEX
+    from gma.tensors import Stiffness, ti_projection
+
+    rng = np.random.default_rng(5)
+    a = rng.normal(size=(6, 6))
+    C = Stiffness(a @ a.T)
+    for k in ORTHO9:
+        assert C[k] == float(C.voigt[VOIGT_INDEX[k]])
+    assert list(C.components()) == list(ORTHO9)
+    again = Stiffness.from_components(C.components())
+    assert all(again[k] == C[k] for k in ORTHO9)
+    assert again.voigt[0, 3] == 0.0 and np.allclose(again.voigt, again.voigt.T)
+    assert C.ti() == ti_projection(C.voigt)
+    assert C.symmetry_defect == ti_projection(C.voigt).defect > 0
+    assert np.allclose(T.stiffness_to_voigt(C.tensor()), C.voigt)
+    with pytest.raises(ValueError):
+        Stiffness(np.zeros((3, 3)))
