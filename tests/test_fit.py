@@ -241,3 +241,13 @@ def test_exact_candidates_all_found():
     meas = F.measured(model.stiffness(p))
     cands = F.exact_candidates(meas.ti)
     assert any(np.allclose(c, p.as_array(), rtol=1e-6, atol=1e-6) for c in cands)
+
+
+def test_free_directions_are_orthogonal_to_the_active_constraints():
+    from gma import fit as fit_mod
+
+    assert np.array_equal(fit_mod._free_directions([]), np.eye(5))
+    grads = [np.eye(5)[4], np.array([-1.0, 1.0, 0, 0, 0])]
+    T = fit_mod._free_directions(grads)
+    assert T.shape == (5, 3)
+    assert np.allclose(np.array(grads) @ T, 0.0) and np.allclose(T.T @ T, np.eye(3))

@@ -432,3 +432,27 @@ def test_network_derivatives_consistent():
         Ep, Em, E0 = net.energy(h * u)[0], net.energy(-h * u)[0], net.E0
         assert (Ep - Em) / (2 * h) / net.V == pytest.approx(g @ net.sigma, rel=1e-6)
         assert (Ep + Em - 2 * E0) / h ** 2 / net.V == pytest.approx(g @ net.C @ g, rel=1e-4)
+
+
+def test_scheme_choice_falls_back_to_one_sided_and_says_why():
+    rows, _ = synthetic_rows(random_network(200, seed=1), "paper9", 1e-4, "central")
+    flags, notes = [], []
+    data = probes.ProbeData.from_rows(rows)
+    assert probes._choose_scheme(data, None, flags, notes) == "central" and not flags
+    cut = probes.ProbeData.from_rows(rows[:-1])
+    assert probes._choose_scheme(cut, None, flags, notes) == "one-sided"
+    assert flags == ["central_incomplete"] and notes[0].startswith("evaluated one-sided")
+    with pytest.raises(ValueError):
+        probes._choose_scheme(data, "two-sided", [], [])
+
+
+def test_energy_drop_is_noted_only_beyond_the_noise_of_its_energies():
+    rows, E0 = synthetic_rows(random_network(200, seed=1), "paper9", 1e-4, "central")
+    data = probes.ProbeData.from_rows(rows)
+    ev = probes._Evaluation(data, E0, 1.0, None, np.zeros(6, bool), "central", noise_sd=1.0)
+    rows_idx = np.arange(2)
+    limit = ev.tol_E * np.sqrt(6.0)
+    assert not probes._energy_drop(ev, np.array([-0.99 * limit, 0.0]), rows_idx, 6.0, "drop ")
+    assert ev.notes == []
+    assert probes._energy_drop(ev, np.array([0.0, -1.01 * limit]), rows_idx, 6.0, "drop ")
+    assert ev.notes == ["drop " + data.names[1]]
