@@ -611,6 +611,19 @@ def _variation_section(doc: Doc, sr: SceneRuns, scene: str, runs, out_dir: Path)
     doc.table(["quantity", "seed sd (n)", "path sd (n)"]
               + [f"{MINIMISER_TAGS[t]} bias (pairs)" for t in tags]
               + ["engine: YADE - pma", "dominant"], rows)
+    ytab = variation_table(scene, roots[0], "yade")
+    if len(ytab):
+        ytab.to_csv(out_dir / "variation_yade.csv", index=False)
+        doc.p(f"YADE at eps33 = {float(ytab['eps33'].iloc[0]):.3f}: the sd over its seed members "
+              "and over its path members (the same packing moved by 1e-9 R; `gma.variation "
+              "--engine yade`), C, Kn, Ks in MPa; few members, so rough.")
+        doc.table(["quantity", "seed sd (n)", "path sd (n)", "dominant"],
+                  [[r["quantity"],
+                    f"{_g(r.get('sd_seed', math.nan) * (1e-6 if r['quantity'][0] in 'CK' else 1), 3)}"
+                    f" ({int(r.get('n_seed', 0))})",
+                    f"{_g(r.get('sd_path', math.nan) * (1e-6 if r['quantity'][0] in 'CK' else 1), 3)}"
+                    f" ({int(r.get('n_path', 0))})", r["dominant"]]
+                   for _, r in ytab.iterrows()])
 
 
 def _determined_section(doc: Doc, sr: SceneRuns) -> None:

@@ -187,7 +187,7 @@ def aggregate(tables: dict, quantities=ORTHO9 + PARAM_NAMES) -> pd.DataFrame:
                 n_tan += int(str(r.get("source", "")) == "tangent")
             rows.append({"eps33": e, "quantity": q, **summarize(vals),
                          "n_members": len(entries), "n_excluded": len(excluded),
-                         "n_tangent": n_tan, "excluded": ";".join(excluded)})
+                         "n_tangent": n_tan, "excluded": ";".join(map(str, excluded))})
     cols = ["eps33", "quantity", *SUMMARY_COLUMNS, "n_members", "n_excluded", "n_tangent",
             "excluded"]
     return pd.DataFrame(rows, columns=cols)

@@ -119,6 +119,9 @@ def test_flagged_rows_are_left_out_and_counted():
     assert c11["n"] == 2 and c11["n_excluded"] == 1 and c11["excluded"] == "b"
     assert c11["mean"] == pytest.approx(0.5)        # the unjammed zero is a real C
     assert kn["n"] == 1 and kn["n_excluded"] == 2 and kn["mean"] == 2.0
+    # members may be named by number (analysis.figures.member_band): the names are listed
+    agg = stats.aggregate({0: good, 1: bad}, quantities=("C11",))
+    assert agg.iloc[0]["excluded"] == "1"
 
 
 def test_fit_of_mean_matches_the_known_point():
