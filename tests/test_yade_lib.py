@@ -114,6 +114,7 @@ class _Sec:
     wall_law: str = "box"
     kind: str = "rigid"
     gravity: tuple = (0.0, 0.0, 0.0)
+    container: str = "walls"
 
 
 class _FakeScene:
@@ -122,6 +123,7 @@ class _FakeScene:
                             wall_law=kw.get("wall_law", "box"))
         self.walls = _Sec(kind=kw.get("kind", "rigid"), friction=kw.get("wall_friction", 0.0))
         self.body_forces = _Sec(gravity=kw.get("gravity", (0.0, 0.0, 0.0)))
+        self.loading = _Sec(container=kw.get("container", "walls"))
 
 
 def test_check_supported_accepts_the_weightless_frictionless_scene(tiny_scene):
@@ -136,6 +138,7 @@ def test_check_supported_accepts_the_weightless_frictionless_scene(tiny_scene):
     ({"law": "linear"}, "contact.law"),
     ({"wall_law": "facet"}, "contact.wall_law"),
     ({"kind": "elastic"}, "walls.kind"),
+    ({"container": "periodic"}, "loading.container"),
 ])
 def test_check_supported_names_the_unsupported_effect(kw, key):
     with pytest.raises(yadelib.UnsupportedEffect, match=key.replace(".", r"\.")):

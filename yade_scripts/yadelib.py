@@ -102,7 +102,7 @@ def check_supported(scene) -> None:
         problems.append(f"contact.friction = {scene.contact.friction!r} (only 0: frictionless Hertz)")
     if scene.contact.wall_law != "box":
         problems.append(f"contact.wall_law = {scene.contact.wall_law!r} (only 'box')")
-    if getattr(scene.loading, "container", "walls") != "walls":
+    if scene.loading.container != "walls":
         problems.append(f"loading.container = {scene.loading.container!r} (only 'walls': YADE's "
                         f"periodic Cell is not driven by this harness yet; gma.pma runs "
                         f"'periodic')")
