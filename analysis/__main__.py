@@ -50,31 +50,27 @@ def _sizes(args) -> int:
 
 
 def _paths(args) -> int:
-    from analysis.paths import PathDataError, write_paths_report
-    from gma.statefunctions import StateFunctionError
-    try:
-        res = write_paths_report(args.runs_, args.runs, args.out, args.engine, args.name)
-    except (PathDataError, StateFunctionError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    print(res["md"])
+    from analysis.paths import write_paths_report
+    print(write_paths_report(args.runs_, args.runs, args.out, args.engine, args.name)["md"])
     return 0
 
 
 def _paths_study(args) -> int:
     from analysis.paths import write_study
-    from gma.statefunctions import StateFunctionError
-    try:
-        res = write_study(args.scene, [float(v) for v in args.ratios.split()],
-                          args.containers.split(), [int(v) for v in args.sizes.split()],
-                          args.runs, args.out, args.engine)
-    except (StateFunctionError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    res = write_study(args.scene, [float(v) for v in args.ratios.split()],
+                      args.containers.split(), [int(v) for v in args.sizes.split()],
+                      args.runs, args.out, args.engine)
     print(res["md"])
     for m in res["missing"]:
         print(f"missing: {m}")
     return 0
+
+
+def _run_options(p) -> None:
+    """--runs, --out and --engine, as every analysis of run records takes them."""
+    p.add_argument("--runs", default="runs")
+    p.add_argument("--out", default="reports")
+    p.add_argument("--engine", default="pma", choices=("pma", "yade"))
 
 
 def main(argv=None) -> int:
@@ -91,16 +87,12 @@ def main(argv=None) -> int:
     p = sub.add_parser("sizes", help="the size effect of an ensemble (make ensemble SIZES=...): "
                        "reports/<scene>/size_effect.{csv,md,png}")
     p.add_argument("scene")
-    p.add_argument("--runs", default="runs")
-    p.add_argument("--out", default="reports")
-    p.add_argument("--engine", default="pma", choices=("pma", "yade"))
+    _run_options(p)
     p.set_defaults(func=_sizes)
     p = sub.add_parser("paths", help="what the GMA parameters are functions of across loading "
                        "paths: reports/<name>/paths.{md,png}, paths_*.csv")
     p.add_argument("runs_", nargs="+", metavar="RUN", help="run directories, one per path")
-    p.add_argument("--runs", default="runs")
-    p.add_argument("--out", default="reports")
-    p.add_argument("--engine", default="pma", choices=("pma", "yade"))
+    _run_options(p)
     p.add_argument("--name", default=None, help="report name (default: the runs joined by '+')")
     p.set_defaults(func=_paths)
     p = sub.add_parser("paths-study", help="the members of gma.paths (make paths): paths, "
@@ -109,17 +101,17 @@ def main(argv=None) -> int:
     p.add_argument("--ratios", default="0 0.5 1")
     p.add_argument("--containers", default="walls periodic")
     p.add_argument("--sizes", default="")
-    p.add_argument("--runs", default="runs")
-    p.add_argument("--out", default="reports")
-    p.add_argument("--engine", default="pma", choices=("pma", "yade"))
+    _run_options(p)
     p.set_defaults(func=_paths_study)
     args = parser.parse_args(argv)
     from gma.record import RecordError
     from gma.scene import SceneError
     from gma.usererror import os_error_message
+    from analysis.paths import PathDataError
+    from gma.statefunctions import StateFunctionError
     try:
         return args.func(args)
-    except (RecordError, SceneError) as exc:
+    except (RecordError, SceneError, PathDataError, StateFunctionError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:          # permissions on reports/ or runs/, a missing file: the path
