@@ -31,6 +31,30 @@ def test_tiny_pma_record_equals_the_kept_one_but_the_timings(tiny_scene, tiny_pa
     assert compare_records(RECORDS / "tiny" / "pma", out) == []
 
 
+@pytest.mark.yade
+@pytest.mark.slow
+def test_tiny_yade_record_equals_the_kept_one_but_the_timings(tiny_packing, tmp_path):
+    """The walled YADE scene (yadelib.Sim) is built and driven as when the kept record was
+    made: same bodies, engines, functors and order of operations, so the same bits."""
+    import subprocess
+    import sys
+
+    from conftest import REPO, SCENES, require_yade
+    require_yade()
+    packing = tmp_path / "packing.npz"
+    tiny_packing.save(packing)
+    out = tmp_path / "yade"
+    r = subprocess.run(["yade", "-n", "-x", "-j1", str(REPO / "yade_scripts" / "compact.py"),
+                        "--scene", str(SCENES / "tiny.toml"), "--packing", str(packing),
+                        "--out", str(out), "--threads", "1"], cwd=REPO, capture_output=True,
+                       text=True, timeout=900)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-2000:]
+    fit = subprocess.run([sys.executable, "-m", "gma", "fit", str(out)], cwd=REPO,
+                         capture_output=True, text=True)
+    assert fit.returncode == 0, fit.stderr[-2000:]
+    assert compare_records(RECORDS / "tiny" / "yade", out) == []
+
+
 def test_the_comparison_names_a_changed_value_and_ignores_the_seconds(tmp_path):
     run = tmp_path / "run"
     shutil.copytree(RECORDS / "tiny" / "pma", run)

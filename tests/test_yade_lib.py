@@ -115,6 +115,7 @@ class _Sec:
     kind: str = "rigid"
     gravity: tuple = (0.0, 0.0, 0.0)
     container: str = "walls"
+    shear_mode: str = "tilt"
 
 
 class _FakeScene:
@@ -124,6 +125,7 @@ class _FakeScene:
         self.walls = _Sec(kind=kw.get("kind", "rigid"), friction=kw.get("wall_friction", 0.0))
         self.body_forces = _Sec(gravity=kw.get("gravity", (0.0, 0.0, 0.0)))
         self.loading = _Sec(container=kw.get("container", "walls"))
+        self.probes = _Sec(shear_mode=kw.get("shear_mode", "tilt"))
 
 
 def test_check_supported_accepts_the_weightless_frictionless_scene(tiny_scene):
@@ -138,11 +140,45 @@ def test_check_supported_accepts_the_weightless_frictionless_scene(tiny_scene):
     ({"law": "linear"}, "contact.law"),
     ({"wall_law": "facet"}, "contact.wall_law"),
     ({"kind": "elastic"}, "walls.kind"),
-    ({"container": "periodic"}, "loading.container"),
+    ({"container": "cylinder"}, "loading.container"),
+    ({"container": "periodic", "shear_mode": "slide"}, "probes.shear_mode"),
 ])
 def test_check_supported_names_the_unsupported_effect(kw, key):
     with pytest.raises(yadelib.UnsupportedEffect, match=key.replace(".", r"\.")):
         yadelib.check_supported(_FakeScene(**kw))
+
+
+def test_check_supported_accepts_a_periodic_cell():
+    sc = _FakeScene(container="periodic")
+    yadelib.check_supported(sc)
+    assert yadelib.effects(sc) == ["hertz_normal_contact", "periodic_cell"]
+
+
+def test_measure_periodic_takes_the_image_across_a_face():
+    """Two spheres touching through the x face: the branch is the pair vector to the image
+    (YADE's cellDist), the stress the contact virial, no wall."""
+    L, g = 10 * R, 1e-3 * R
+    A = np.diag([L, L, L])
+    c = np.full(3, 0.5 * L)
+    x = np.array([[0.5 * R, 0.5 * L, 0.5 * L], [L - 1.5 * R + g, 0.5 * L, 0.5 * L]])
+    n_h = hertz.hertz_constant(7e9, 0.3, R)
+    raw = {"id1": np.array([0]), "id2": np.array([1]), "pen": np.array([g]),
+           "kno": np.array([n_h]), "normal": np.array([[-1.0, 0.0, 0.0]]),
+           "cell_dist": np.array([[-1.0, 0.0, 0.0]])}
+    q, arrays = yadelib.measure_periodic(x, R, A, c, raw, np.zeros((2, 3)), n_h)
+    np.testing.assert_allclose(arrays["branch"], [[-(2 * R - g), 0.0, 0.0]], rtol=1e-12)
+    f = float(hertz.force(n_h, g))
+    assert q["sigma"][0, 0] == pytest.approx(f * (2 * R - g) / L**3, rel=1e-12)
+    assert q["sigma"][1, 1] == 0 and q["energy_pw"] == 0 and q["n_wall_contacts"] == 0
+    assert q["energy"] == pytest.approx(float(hertz.energy(n_h, g)), rel=1e-12)
+    assert not arrays["is_wall"].any()
+    np.testing.assert_array_equal(arrays["cell"], A)
+
+
+def test_a_cell_too_narrow_for_yade_is_named():
+    yadelib.check_cell_size(np.diag([7 * R, 10 * R, 10 * R]), R)
+    with pytest.raises(ValueError, match=r"6\.00 radii wide.*particles\.count"):
+        yadelib.check_cell_size(np.diag([10 * R, 10 * R, 6 * R]), R)
 
 
 def _box():

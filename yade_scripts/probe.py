@@ -85,7 +85,7 @@ def main(argv):
     shear_mode = args.shear_mode or sc.probes.shear_mode
 
     t0 = time.time()
-    sim = yadelib.Sim(sc)
+    sim = yadelib.make_sim(sc)
     sim.load(args.state)
     base = sim.state(step=False)
     out = {"state": args.state, "scene": sc.to_dict(), "scheme": scheme, "shear_mode": shear_mode,

@@ -1,13 +1,14 @@
 """YADE behind the compaction driver's contract (gma.compaction.Engine): the one adapter the
 driver talks to inside a yade process.
 
-State: YADE's scene (yadelib.Sim: N spheres and six Box walls), saved and loaded with O.save /
+State: YADE's scene (yadelib.Sim: N spheres and six Box walls; yadelib.PeriodicSim in a periodic
+Cell, scene ``loading.container = "periodic"``), saved and loaded with O.save /
 O.load (state/step_NNNN.yade.gz; only probe points' and the last committed step's are kept:
 they are large).  A box is imposed by moving the walls and, with ``yade.affine_premap``,
 mapping the particles affinely from the box they are in (not when the box is the one they are
-in already: the first step after a build).  A relaxation runs dynamic relaxation with the
-walls fixed (yadelib.Sim.relax) until the equilibrium residual is below ``yade.tolerance``; a
-step the record holds in full (step 0, probe points) relaxes to that tolerance, the others
+in already: the first step after a build); in a periodic Cell the Cell takes the box.  A
+relaxation runs dynamic relaxation with the walls (the Cell) fixed (yadelib.Sim.relax) until
+the equilibrium residual is below ``yade.tolerance``; a step the record holds in full (step 0, probe points) relaxes to that tolerance, the others
 to ``yade.tolerance * yade.path_tolerance_factor`` with at most ``yade.path_max_steps`` DEM
 steps when set.  A probe point relaxes each perturbation of the scene's probe set from the
 probe point's checkpoint (yadelib.run_probes), here or as independent yade tasks
@@ -79,7 +80,7 @@ class YadeEngine:
         self.scene = scene
         self.options = options or YadeOptions()
         self.executor = executor            # gma.parallel executor for probe_executor local
-        self.sim = yadelib.Sim(scene)
+        self.sim = yadelib.make_sim(scene)
         self.version = yade.config.version
         self.dem_steps = 0                  # DEM steps of compaction relaxations not counted yet
         self.last = None                    # (yadelib.State, relax info, dt, kinetic)
@@ -95,9 +96,11 @@ class YadeEngine:
 
     def run_meta(self) -> dict:
         y, sim = self.scene.yade, self.sim
+        container = ({"wall_thickness": sim.thickness} if sim.walls
+                     else {"container": "periodic"})
         return {"engine_version": self.version, "effects": yadelib.effects(self.scene),
                 "engines_used": sim.engines_used(), "functors": sim.functors_used(),
-                "wall_thickness": sim.thickness, "threads": int(sim.O.numThreads),
+                **container, "threads": int(sim.O.numThreads),
                 "solver": {"damping": y.damping, "timestep_safety": y.timestep_safety,
                            "tolerance": y.tolerance, "check_every": y.check_every,
                            "max_steps": y.max_steps, "affine_premap": y.affine_premap,
@@ -135,7 +138,7 @@ class YadeEngine:
         moved = not (np.array_equal(sim.A, box.A) and np.array_equal(sim.c, box.c))
         if moved and self.scene.yade.affine_premap:
             sim.set_positions(yadelib.box_map(sim.A, sim.c, box.A, box.c, sim.positions()))
-        sim.place_walls(box.A, box.c)
+        sim.set_box(box.A, box.c)
 
     def save_checkpoint(self, path, step: int, eps33: float) -> None:
         self.sim.save(path)

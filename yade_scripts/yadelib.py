@@ -44,7 +44,8 @@ import time
 import numpy as np
 
 from gma import compaction, geometry, hertz
-from gma.conventions import EFFECTS, N_WALLS, WALL_NAMES, probe_signs, wall_particle_id
+from gma.conventions import (CONTAINER_EFFECTS, N_WALLS, WALL_NAMES, effects_of, probe_signs,
+                              wall_particle_id)
 
 # Box wall thickness in radii: >= 2 R so that no centre crosses a wall's mid-plane
 # (a thin Box reverses its force once a centre is inside it).
@@ -102,10 +103,12 @@ def check_supported(scene) -> None:
         problems.append(f"contact.friction = {scene.contact.friction!r} (only 0: frictionless Hertz)")
     if scene.contact.wall_law != "box":
         problems.append(f"contact.wall_law = {scene.contact.wall_law!r} (only 'box')")
-    if scene.loading.container != "walls":
-        problems.append(f"loading.container = {scene.loading.container!r} (only 'walls': YADE's "
-                        f"periodic Cell is not driven by this harness yet; gma.pma runs "
-                        f"'periodic')")
+    if scene.loading.container not in CONTAINER_EFFECTS:
+        problems.append(f"loading.container = {scene.loading.container!r} (one of "
+                        f"{sorted(CONTAINER_EFFECTS)})")
+    elif scene.loading.container == "periodic" and scene.probes.shear_mode != "tilt":
+        problems.append(f"probes.shear_mode = {scene.probes.shear_mode!r} in a periodic cell (only "
+                        f"'tilt': there are no walls to slide along; the cell's shear is a tilt)")
     if scene.walls.kind != "rigid":
         problems.append(f"walls.kind = {scene.walls.kind!r} (only 'rigid')")
     if scene.walls.friction != 0:
@@ -115,14 +118,18 @@ def check_supported(scene) -> None:
         problems.append(f"body_forces.gravity = {list(g)!r} (only [0, 0, 0]: weightless)")
     if problems:
         raise UnsupportedEffect("the YADE model simulates frictionless Hertz spheres in a rigid "
-                                "frictionless Box-walled die without gravity; unsupported: "
-                                + "; ".join(problems))
+                                "frictionless Box-walled die or a periodic Cell, without gravity; "
+                                "unsupported: " + "; ".join(problems))
 
 
 def effects(scene) -> list[str]:
     """Effects simulated for a (supported) scene."""
     check_supported(scene)
-    return list(EFFECTS)
+    return list(effects_of(scene))
+
+
+def is_periodic(scene) -> bool:
+    return scene.loading.container == "periodic"
 
 
 def wall_thickness(radius: float) -> float:
@@ -228,9 +235,45 @@ def measure(positions, radius, A, c, raw, net_forces, n_h) -> tuple[dict, dict]:
     return quantities, arrays
 
 
+def measure_periodic(positions, radius, A, c, raw, net_forces, n_h) -> tuple[dict, dict]:
+    """measure() for a periodic Cell (A its matrix hSize, c the centre the record keeps): every
+    contact is sphere-sphere, between id1 and the image of id2 shifted by A cellDist (``raw``
+    has YADE's ``cell_dist`` (Nc, 3) besides measure()'s keys); the branch is that pair vector
+    and the stress the contact virial (gma.geometry.virial_stress), as gma.pma's periodic cell
+    records them."""
+    x = np.asarray(positions, dtype=float)
+    n = len(x)
+    id1 = np.asarray(raw["id1"], dtype=np.int64)
+    id2 = np.asarray(raw["id2"], dtype=np.int64)
+    if np.any(id1 >= n) or np.any(id2 >= n):
+        raise ValueError("a body other than the spheres interacts in the periodic Cell")
+    pen = np.asarray(raw["pen"], dtype=float)
+    kno = np.asarray(raw["kno"], dtype=float)
+    normal = np.asarray(raw["normal"], dtype=float).reshape(-1, 3)
+    shift = np.asarray(raw["cell_dist"], dtype=float).reshape(-1, 3) @ np.asarray(A, dtype=float).T
+    branch = x[id2] + shift - x[id1]
+    g = np.maximum(pen, 0.0)
+    fn = kno * g * np.sqrt(g)
+    kn = 1.5 * kno * np.sqrt(g)
+    energy = float((0.4 * kno * g * g * np.sqrt(g)).sum())
+    vol = geometry.volume(A)
+    sigma = geometry.virial_stress(fn, branch, normal, vol)
+    stats = geometry.contact_statistics(id1, id2, n)
+    points, normals = geometry.walls(A, c)
+    quantities = {"energy_pp": energy, "energy_pw": 0.0, "energy": energy, "sigma": sigma,
+                  "residual": geometry.residual(net_forces, n_h, radius, fn), "volume": vol,
+                  **stats}
+    arrays = {"id1": id1, "id2": id2, "branch": branch, "normal": normal, "overlap": pen,
+              "kn": kn, "fn": fn, "is_wall": np.zeros(len(id1), dtype=bool), "kno": kno,
+              "positions": x, "radii": np.full(n, float(radius)), "wall_points": points,
+              "wall_normals": normals, "cell": np.asarray(A, dtype=float), "volume": vol}
+    return quantities, arrays
+
+
 def check_configuration(positions, forces, radius, A, c, max_overlap_pp, kinetic, elastic,
-                        energy_start, energy_floor, where: str) -> None:
-    """Raise Divergence naming ``where`` and the cause if the relaxation blew up."""
+                        energy_start, energy_floor, where: str, walls: bool = True) -> None:
+    """Raise Divergence naming ``where`` and the cause if the relaxation blew up (``walls``:
+    a centre behind a wall is one; in a periodic Cell a centre crossing a face is not)."""
     x = np.asarray(positions, dtype=float)
     f = np.asarray(forces, dtype=float)
     if not (np.isfinite(x).all() and np.isfinite(f).all() and math.isfinite(kinetic)
@@ -239,7 +282,7 @@ def check_configuration(positions, forces, radius, A, c, max_overlap_pp, kinetic
             if not (np.isfinite(x).all() and np.isfinite(f).all()) else -1
         raise Divergence(f"{where}: NaN/inf in the state (first bad particle {bad}, kinetic energy "
                          f"{kinetic}, elastic energy {elastic})")
-    d = wall_distances(x, A, c)
+    d = wall_distances(x, A, c) if walls else np.ones((1, 1))
     i, w = np.unravel_index(int(np.argmin(d)), d.shape)
     if d[i, w] < 0:
         raise Divergence(f"{where}: particle {i} left the box through wall {WALL_NAMES[w]} "
@@ -305,6 +348,9 @@ class State:
 class Sim:
     """The YADE scene of a gma scene: build, place walls, relax, measure, save, load."""
 
+    walls = True
+    functors = FUNCTORS
+
     def __init__(self, scene):
         check_supported(scene)
         self.scene = scene
@@ -316,8 +362,9 @@ class Sim:
         self.energy_floor = self.n * float(hertz.energy(self.n_h, 1e-3 * self.radius))
         import yade.wrapper as yw
         from yade import utils
-        from yade.minieigenHP import Quaternion, Vector3
+        from yade.minieigenHP import Matrix3, Quaternion, Vector3
         self.yw = yw
+        self.Matrix3 = Matrix3
         self.utils = utils
         self.Vector3 = Vector3
         self.Quaternion = Quaternion
@@ -337,19 +384,18 @@ class Sim:
         x = np.asarray(positions, dtype=float)
         if x.shape != (self.n, 3):
             raise ValueError(f"packing has {x.shape} positions, the scene wants ({self.n}, 3)")
+        self._before_bodies(A)
         ids = O.bodies.append([utils.sphere(tuple(p), self.radius, material=mat) for p in x])
         assert ids == list(range(self.n))
-        for w in wall_layout(A, c, self.thickness):
-            b = utils.box(tuple(w["centre"]), tuple(w["half_extents"]), fixed=True, material=mat)
-            b.state.isDamped = False
-            O.bodies.append(b)
+        self._add_container(A, c, mat)
         pw = utils.PWaveTimeStep()
         safety = sc.yade.timestep_safety
+        bound = [getattr(yw, name)() for name in self.functors if name.startswith("Bo1_")]
+        geom = [getattr(yw, name)() for name in self.functors if name.startswith("Ig2_")]
         O.engines = [
             yw.ForceResetter(),
-            yw.InsertionSortCollider([yw.Bo1_Sphere_Aabb(), yw.Bo1_Box_Aabb()]),
-            yw.InteractionLoop([yw.Ig2_Sphere_Sphere_ScGeom(), yw.Ig2_Box_Sphere_ScGeom()],
-                               [yw.Ip2_FrictMat_FrictMat_MindlinPhys()],
+            yw.InsertionSortCollider(bound),
+            yw.InteractionLoop(geom, [yw.Ip2_FrictMat_FrictMat_MindlinPhys()],
                                [yw.Law2_ScGeom_MindlinPhys_Mindlin()]),
             yw.GlobalStiffnessTimeStepper(timestepSafetyCoefficient=safety, timeStepUpdateInterval=10,
                                           maxDt=2 * pw, defaultDt=safety * pw),
@@ -358,7 +404,18 @@ class Sim:
         O.dt = safety * pw
         O.trackEnergy = False
         self.bind()
-        self.place_walls(A, c)
+        self.set_box(A, c)
+
+    def _before_bodies(self, A) -> None:
+        pass
+
+    def _add_container(self, A, c, mat) -> None:
+        """The six Box walls (ids N..N+5), fixed and undamped; set_box places them."""
+        for w in wall_layout(A, c, self.thickness):
+            b = self.utils.box(tuple(w["centre"]), tuple(w["half_extents"]), fixed=True,
+                               material=mat)
+            b.state.isDamped = False
+            self.O.bodies.append(b)
 
     def bind(self) -> None:
         """(Re-)fetch the engines after a build or a load (old references die with the scene)."""
@@ -406,6 +463,10 @@ class Sim:
         O.tags["gma_box"] = box_tag(self.A, self.c)
         self.collider.doSort = True
 
+    def set_box(self, A, c) -> None:
+        """The container to box (A, c): here the six walls (place_walls)."""
+        self.place_walls(A, c)
+
     def positions(self) -> np.ndarray:
         b = self.O.bodies
         return np.array([tuple(b[i].state.pos) for i in range(self.n)])
@@ -445,7 +506,10 @@ class Sim:
             self.newton.dead = False
 
     def raw_contacts(self) -> dict:
-        id1, id2, pen, kno, nrm = [], [], [], [], []
+        """Every real interaction with positive overlap; in a periodic Cell also its image
+        shift ``cell_dist``."""
+        id1, id2, pen, kno, nrm, shift = [], [], [], [], [], []
+        periodic = not self.walls
         for i in self.O.interactions:
             if not i.isReal:
                 continue
@@ -458,9 +522,14 @@ class Sim:
             pen.append(p)
             kno.append(i.phys.kno)
             nrm.append(tuple(g.normal))
-        return {"id1": np.array(id1, dtype=np.int64), "id2": np.array(id2, dtype=np.int64),
-                "pen": np.array(pen, dtype=float), "kno": np.array(kno, dtype=float),
-                "normal": np.array(nrm, dtype=float).reshape(-1, 3)}
+            if periodic:
+                shift.append(tuple(i.cellDist))
+        raw = {"id1": np.array(id1, dtype=np.int64), "id2": np.array(id2, dtype=np.int64),
+               "pen": np.array(pen, dtype=float), "kno": np.array(kno, dtype=float),
+               "normal": np.array(nrm, dtype=float).reshape(-1, 3)}
+        if periodic:
+            raw["cell_dist"] = np.array(shift, dtype=float).reshape(-1, 3)
+        return raw
 
     def state(self, step: bool = True) -> State:
         """Measure the current configuration (after a measure step unless step=False)."""
@@ -540,7 +609,8 @@ class Sim:
     def _check(self, st: State, e_start: float, where: str) -> None:
         check_configuration(st.positions, st.forces, self.radius, self.A, self.c,
                             float(self.utils.maxOverlapRatio()) if st.q["n_contacts"] else 0.0,
-                            self.kinetic(), st.energy, e_start, self.energy_floor, where)
+                            self.kinetic(), st.energy, e_start, self.energy_floor, where,
+                            walls=self.walls)
         if not math.isfinite(st.residual):
             raise Divergence(f"{where}: the equilibrium residual is {st.residual}")
 
@@ -562,6 +632,78 @@ class Sim:
         if self.A is None:
             raise RuntimeError(f"{path}: checkpoint without the gma_box tag")
         self.measure_step()
+
+
+class PeriodicSim(Sim):
+    """The YADE scene of a gma scene in a periodic Cell (``loading.container = "periodic"``):
+    N spheres, no walls, O.periodic with the Cell's hSize the box's edge matrix A.
+
+    Positions stay in the record's frame (the box centred at c): periodic space is the same
+    wherever the lattice of images is anchored, and an affine map x' = c' + F (x - c) with
+    F = A' A^-1 maps every image x + A n to x' + A' n, so imposing a box is setting hSize (and,
+    with yade.affine_premap, mapping the particles as in the die).  hSize is set between
+    relaxations, with the Cell's velocity gradient zero throughout: the frictionless Hertz law
+    keeps no tangential history that a jump of the cell would leave stale, and each
+    relaxation starts at rest.  The stress is the contact virial (measure_periodic)."""
+
+    walls = False
+    functors = ("Bo1_Sphere_Aabb", "Ig2_Sphere_Sphere_ScGeom", "Ip2_FrictMat_FrictMat_MindlinPhys",
+                "Law2_ScGeom_MindlinPhys_Mindlin")
+
+    def _before_bodies(self, A) -> None:
+        self.O.periodic = True
+        self._set_cell(A)
+
+    def _add_container(self, A, c, mat) -> None:
+        pass
+
+    def _set_cell(self, A) -> None:
+        self.O.cell.hSize = self.Matrix3(*np.asarray(A, dtype=float).ravel())
+
+    def set_box(self, A, c) -> None:
+        """The Cell to box (A, c): hSize = A, its velocity gradient zero."""
+        check_cell_size(A, self.radius)
+        self._set_cell(A)
+        self.O.cell.velGrad = self.Matrix3(*np.zeros(9))
+        self.A = np.array(A, dtype=float)
+        self.c = np.array(c, dtype=float)
+        self.O.tags["gma_box"] = box_tag(self.A, self.c)
+        self.collider.doSort = True
+
+    def place_walls(self, A, c) -> None:
+        raise TypeError("a periodic Cell has no walls: use set_box")
+
+    def state(self, step: bool = True) -> State:
+        if step:
+            self.measure_step()
+        x = self.positions()
+        f = self.forces()
+        q, arrays = measure_periodic(x, self.radius, self.A, self.c, self.raw_contacts(), f,
+                                     self.n_h)
+        return State(x, f, q, arrays, self.A, self.c)
+
+
+# YADE's periodic collider refuses a body whose bound (2 R enlarged by its Verlet distance,
+# 3 R by default) spans half the cell: measured, a cell of 6.08 R runs and one of 5.77 R is
+# refused.  Past 4 R a sphere would also touch its own image.
+MIN_CELL_WIDTH_RADII = 6.5
+
+
+def check_cell_size(A, radius: float) -> None:
+    """ValueError unless every width of the cell A is more than MIN_CELL_WIDTH_RADII radii."""
+    A = np.asarray(A, dtype=float)
+    vol = abs(float(np.linalg.det(A)))
+    widths = [vol / float(np.linalg.norm(np.cross(A[:, (a + 1) % 3], A[:, (a + 2) % 3])))
+              for a in range(3)]
+    if min(widths) <= MIN_CELL_WIDTH_RADII * radius:
+        raise ValueError(f"the periodic cell is {min(widths) / radius:.2f} radii wide (widths "
+                         f"{', '.join(f'{w:.4g}' for w in widths)} m); YADE needs more than {MIN_CELL_WIDTH_RADII} "
+                         f"radii: use more particles (particles.count) or a smaller strain")
+
+
+def make_sim(scene) -> Sim:
+    """The YADE scene for the scene's container: Sim (the walled die) or PeriodicSim."""
+    return PeriodicSim(scene) if is_periodic(scene) else Sim(scene)
 
 
 # --------------------------------------------------------------------------
@@ -601,7 +743,7 @@ def run_probes(sim: Sim, checkpoint, step: int, perturbations, magnitude: float,
             A1, c1, x1 = geometry.deform(A0, c0, x0, strain_tensor(de_c), shear_mode)
             if sim.scene.yade.affine_premap:
                 sim.set_positions(x1)
-            sim.place_walls(A1, c1)
+            sim.set_box(A1, c1)
             st, info = sim.relax(f"{where}, probe {name} sign {sign:+d}")
             row = {"step": step, "probe": name, "sign": sign,
                    **{col: v for col, v in zip(STRAIN_COLUMNS, de_c)},
