@@ -40,6 +40,7 @@ import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -219,6 +220,104 @@ class Onset:
         return d
 
 
+class _Relaxed(NamedTuple):
+    """A trial's outcome: its strain, the relaxed positions, relax's measure and the state."""
+
+    eps33: float
+    x: np.ndarray
+    measure: dict
+    state: str
+
+
+class _Bisection:
+    """The trials of bisect_onset and its lower bracket end, whose state each trial starts
+    from (mapped into the trial die)."""
+
+    def __init__(self, system, box0, relax, eps_lo, x_lo, log):
+        self.system, self.box0, self.relax, self.log = system, box0, relax, log
+        self.trials: list[Trial] = []
+        self.flags: list[str] = []
+        self.best = None           # (eps, m) of the converged jammed trial of smallest eps
+        self.move_lower(eps_lo, x_lo)
+
+    def move_lower(self, eps, x) -> None:
+        self.eps_lo, self.x_lo = eps, x
+        self.A_lo, self.c_lo = geometry.compaction_box(self.box0, eps)
+
+    def trial(self, eps) -> _Relaxed:
+        from gma.pma import driver
+
+        A, c = geometry.compaction_box(self.box0, eps)
+        x = driver.map_to_die(self.A_lo, self.c_lo, self.x_lo, A, c)
+        self.system.set_walls(*geometry.walls(A, c), c)
+        t0 = time.perf_counter()
+        xr, m, state = self.relax(self.system, x, geometry.volume(A))
+        tr = Trial(float(eps), state, float(m["energy"]), float(m["residual"]),
+                   int(m.get("iterations", 0)), time.perf_counter() - t0)
+        self.trials.append(tr)
+        if state == geometry.STATE_NOT_CONVERGED and "not_converged_trials" not in self.flags:
+            self.flags.append("not_converged_trials")
+        if state == geometry.STATE_JAMMED and (self.best is None or eps < self.best[0]):
+            self.best = (float(eps), m)
+        if self.log:
+            self.log(f"  eps33 = {eps:.6f}: {state}, E = {tr.energy:.3e} J, residual "
+                     f"{tr.residual:.1e} ({tr.seconds:.1f} s)")
+        return _Relaxed(eps, xr, m, state)
+
+
+def _upper_end(bis: _Bisection, eps_hi, extend: list, max_extend: int) -> _Relaxed:
+    """The relaxed upper end, jammed or not converged (both count as carrying load); while it
+    comes out unjammed (path dependence), it becomes the lower end and the next strain of
+    ``extend`` the upper one."""
+    while True:
+        hi = bis.trial(eps_hi)
+        if hi.state != geometry.STATE_UNJAMMED:
+            return hi
+        if not extend or max_extend <= 0:
+            raise ValueError(f"bisect_onset: unjammed at the upper end eps33 = {eps_hi} too")
+        bis.flags.append("bracket_moved")
+        bis.move_lower(eps_hi, hi.x)
+        eps_hi = extend.pop(0)
+        max_extend -= 1
+
+
+def _narrow(bis: _Bisection, hi: _Relaxed, tol: float) -> _Relaxed:
+    """Halve the bracket until it is at most ``tol`` wide; returns its upper end."""
+    while hi.eps33 - bis.eps_lo > tol:
+        mid = bis.trial(0.5 * (bis.eps_lo + hi.eps33))
+        if mid.state == geometry.STATE_UNJAMMED:
+            bis.move_lower(mid.eps33, mid.x)
+        else:
+            hi = mid
+    return hi
+
+
+def _onset(bis: _Bisection, hi: _Relaxed, particle_volume: float) -> Onset:
+    """The Onset of the final bracket, the packing at jamming measured on bis.best."""
+    if hi.state == geometry.STATE_NOT_CONVERGED:
+        bis.flags.append("jammed_end_not_converged")
+    eps_pk, m_pk = bis.best if bis.best is not None else (float(hi.eps33), hi.measure)
+    if bis.best is None:
+        bis.flags.append("no_converged_jammed_trial")
+    stats = geometry.contact_statistics(m_pk["contacts"]["id1"], m_pk["contacts"]["id2"],
+                                        bis.system.n)
+
+    def density(eps):
+        return particle_volume / geometry.volume(geometry.compaction_box(bis.box0, eps)[0])
+
+    eps_lo, eps_hi = bis.eps_lo, hi.eps33
+    sig = [float(m_pk["sigma"][i, i]) for i in range(3)]
+    mid = 0.5 * (eps_lo + eps_hi)
+    return Onset(eps33_unjammed=float(eps_lo), eps33_jammed=float(eps_hi), eps33=float(mid),
+                 half_width=float(0.5 * (eps_hi - eps_lo)), rel_density=density(mid),
+                 rel_density_unjammed=density(eps_lo), rel_density_jammed=density(eps_hi),
+                 coordination=float(stats["coordination"]), n_rattlers=int(stats["n_rattlers"]),
+                 n_contacts=int(stats["n_contacts"]), n_wall_contacts=int(stats["n_wall_contacts"]),
+                 energy=float(m_pk["energy"]), sigma=sig, pressure=float(np.mean(sig)),
+                 eps33_packing=eps_pk, rel_density_packing=density(eps_pk),
+                 trials=[asdict(t) for t in bis.trials], flags=bis.flags, positions=hi.x)
+
+
 def bisect_onset(system, box0, x_lo, eps_lo: float, eps_hi: float, relax, tol: float = JAMMING_TOL,
                  particle_volume: float | None = None, log=None, max_extend: int = 0,
                  eps_extend=()) -> Onset:
@@ -237,83 +336,14 @@ def bisect_onset(system, box0, x_lo, eps_lo: float, eps_hi: float, relax, tol: f
     are those of the converged jammed trial of smallest eps33 (``eps33_packing``; the
     bracket's upper end unless that one did not converge: flag 'jammed_end_not_converged').
     """
-    from gma.pma import driver
-
     if not eps_hi > eps_lo:
         raise ValueError(f"bisect_onset: eps_hi {eps_hi} is not above eps_lo {eps_lo}")
-    n = system.n
-    trials: list[Trial] = []
-    flags: list[str] = []
-    A_lo, c_lo = geometry.compaction_box(box0, eps_lo)
-    x_lo = np.asarray(x_lo, dtype=float).reshape(n, 3)
-
-    def trial(eps):
-        A, c = geometry.compaction_box(box0, eps)
-        x = driver.map_to_die(A_lo, c_lo, x_lo, A, c)
-        system.set_walls(*geometry.walls(A, c), c)
-        t0 = time.perf_counter()
-        xr, m, state = relax(system, x, geometry.volume(A))
-        tr = Trial(float(eps), state, float(m["energy"]), float(m["residual"]),
-                   int(m.get("iterations", 0)), time.perf_counter() - t0)
-        trials.append(tr)
-        if state == geometry.STATE_NOT_CONVERGED and "not_converged_trials" not in flags:
-            flags.append("not_converged_trials")
-        if log:
-            log(f"  eps33 = {eps:.6f}: {state}, E = {tr.energy:.3e} J, residual "
-                f"{tr.residual:.1e} ({tr.seconds:.1f} s)")
-        return xr, m, state, A
-
-    extend = list(eps_extend)
-    best = None                    # (eps, m) of the converged jammed trial of smallest eps
-
-    def keep(eps, m, st):
-        nonlocal best
-        if st == geometry.STATE_JAMMED and (best is None or eps < best[0]):
-            best = (float(eps), m)
-
-    while True:
-        x_hi, m_hi, st_hi, A_hi = trial(eps_hi)
-        keep(eps_hi, m_hi, st_hi)
-        if st_hi != geometry.STATE_UNJAMMED:
-            break
-        if not extend or max_extend <= 0:
-            raise ValueError(f"bisect_onset: unjammed at the upper end eps33 = {eps_hi} too")
-        flags.append("bracket_moved")
-        eps_lo, x_lo = eps_hi, x_hi
-        A_lo, c_lo = geometry.compaction_box(box0, eps_lo)
-        eps_hi = extend.pop(0)
-        max_extend -= 1
-    while eps_hi - eps_lo > tol:
-        mid = 0.5 * (eps_lo + eps_hi)
-        x, m, st, A = trial(mid)
-        if st == geometry.STATE_UNJAMMED:
-            eps_lo, x_lo = mid, x
-            A_lo, c_lo = geometry.compaction_box(box0, eps_lo)
-        else:
-            eps_hi, x_hi, m_hi, st_hi, A_hi = mid, x, m, st, A
-            keep(mid, m, st)
-    if st_hi == geometry.STATE_NOT_CONVERGED:
-        flags.append("jammed_end_not_converged")
-    eps_pk, m_pk = best if best is not None else (float(eps_hi), m_hi)
-    if best is None:
-        flags.append("no_converged_jammed_trial")
-    stats = geometry.contact_statistics(m_pk["contacts"]["id1"], m_pk["contacts"]["id2"], n)
-    vp = particle_volume if particle_volume is not None else float(
-        np.sum(4.0 / 3.0 * np.pi * system.radii ** 3))
-
-    def density(eps):
-        return vp / geometry.volume(geometry.compaction_box(box0, eps)[0])
-
-    sig = [float(m_pk["sigma"][i, i]) for i in range(3)]
-    mid = 0.5 * (eps_lo + eps_hi)
-    return Onset(eps33_unjammed=float(eps_lo), eps33_jammed=float(eps_hi), eps33=float(mid),
-                 half_width=float(0.5 * (eps_hi - eps_lo)), rel_density=density(mid),
-                 rel_density_unjammed=density(eps_lo), rel_density_jammed=density(eps_hi),
-                 coordination=float(stats["coordination"]), n_rattlers=int(stats["n_rattlers"]),
-                 n_contacts=int(stats["n_contacts"]), n_wall_contacts=int(stats["n_wall_contacts"]),
-                 energy=float(m_pk["energy"]), sigma=sig, pressure=float(np.mean(sig)),
-                 eps33_packing=eps_pk, rel_density_packing=density(eps_pk),
-                 trials=[asdict(t) for t in trials], flags=flags, positions=x_hi)
+    x_lo = np.asarray(x_lo, dtype=float).reshape(system.n, 3)
+    bis = _Bisection(system, box0, relax, eps_lo, x_lo, log)
+    hi = _narrow(bis, _upper_end(bis, eps_hi, list(eps_extend), max_extend), tol)
+    if particle_volume is None:
+        particle_volume = float(np.sum(4.0 / 3.0 * np.pi * system.radii ** 3))
+    return _onset(bis, hi, particle_volume)
 
 
 def step_states(steps, scene, engine: str) -> list[str]:

@@ -177,29 +177,15 @@ def derive(run_dir, out_dir=None, mode: str = "slide", yade: str = "yade", log=p
     ``partial``: derive from a record still running (its committed steps); the derived
     record is then not marked complete and says so in meta.json (derived_from.partial)."""
     run_dir = Path(run_dir)
-    src_complete = (run_dir / "complete").exists()
-    if not src_complete and not partial:
-        raise record.RecordError(f"{run_dir}: not complete (finish `make compact` first, or "
-                                 f"pass --partial)")
-    src = record.read_record(run_dir)
+    src, src_complete, base = _source(run_dir, mode, partial)
     meta = src.meta
-    engine = meta.get("engine")
-    if engine not in ("pma", "yade"):
-        raise record.RecordError(f"{run_dir}/meta.json: engine {engine!r}, not pma or yade")
-    base = scene_mod.from_dict(meta["scene"], source=f"{run_dir}/meta.json")
-    if base.probes.shear_mode == mode:
-        raise ValueError(f"{run_dir}: already in shear mode {mode!r}")
+    engine = meta["engine"]
     sc = mode_scene(base, mode)
     out = Path(out_dir) if out_dir else derived_dir(run_dir, mode)
     # the work area: YADE's JSON per probe point (kept, so a rerun resumes)
     work = out.parent / f".{out.name}.derive"
-    src_time = (run_dir / ("complete" if src_complete else "steps.csv")).stat().st_mtime
-    if (out / "complete").exists():
-        if (out / "complete").stat().st_mtime >= src_time:
-            log(f"{out}: complete already, newer than {run_dir} (delete it to derive again)")
-            return out
-        log(f"{out}: older than {run_dir}: derived again")
-        shutil.rmtree(work, ignore_errors=True)
+    if _up_to_date(run_dir, out, work, src_complete, log):
+        return out
     names = shear_probe_names(base.probes.set)
     t_start = time.time()
     work.mkdir(parents=True, exist_ok=True)
@@ -214,37 +200,10 @@ def derive(run_dir, out_dir=None, mode: str = "slide", yade: str = "yade", log=p
     _, step_rows, _ = record.read_csv_rows(run_dir / "steps.csv", record.STEP_COLUMNS)
     _, probe_rows, _ = record.read_csv_rows(run_dir / "probes.csv", record.PROBE_COLUMNS)
     probe_steps = sorted({int(r["step"]) for r in probe_rows})
-    contact_steps = set(src.contact_steps())
-    tangents = None
-    if engine == "pma":
-        from gma.pma.driver import TangentTable
-        tangents = TangentTable(out / "tangent.csv", set())
+    reprobe = _shear_prober(engine, run_dir, out, sc, names, scene_path, work, yade, log)
     log(f"shear-modes: {run_dir} -> {out}: {len(probe_steps)} probe points, probes "
         f"{', '.join(names)} in mode {mode!r} ({engine})")
-    n_new = 0
-    for srow in step_rows:
-        k = int(srow["step"])
-        arrays = None
-        if k in contact_steps:
-            arrays = src.contacts(k)
-        if k in probe_steps:
-            if engine == "pma":
-                new, tan, upd = pma_shear_probes(run_dir, k, sc, names, log=log)
-                if arrays is not None and "C_hessian" in arrays:
-                    arrays.update(upd)
-                tangents.append(k, float(srow["eps33"]), tan)
-            else:
-                new = yade_shear_probes(run_dir, k, scene_path, names, mode,
-                                        work / f"step_{k:04d}.json", yade=yade,
-                                        threads=int(sc.yade.threads), log=log)
-            kept = [r for r in probe_rows if int(r["step"]) == k and r["probe"] not in names]
-            if arrays is not None:
-                writer.write_contacts(k, arrays)
-            writer.append_probes(kept + new)
-            n_new += len(new)
-        elif arrays is not None:
-            writer.write_contacts(k, arrays)
-        writer.append_step(srow)
+    n_new = _copy_steps(writer, src, step_rows, probe_rows, probe_steps, names, reprobe)
     seconds = time.time() - t_start
     writer.write_meta(
         derived_from={"run_dir": str(run_dir), "scene_hash": meta.get("scene_hash"),
@@ -262,6 +221,85 @@ def derive(run_dir, out_dir=None, mode: str = "slide", yade: str = "yade", log=p
     log(f"shear-modes: {out} {'complete' if src_complete else 'written (partial: the source run is not complete)'}"
         f" ({n_new} probe rows recomputed, {seconds:.0f} s)")
     return out
+
+
+def _source(run_dir: Path, mode: str, partial: bool):
+    """(record, whether it is complete, its scene) of a record that can be derived in
+    ``mode``; a RecordError or ValueError says why not."""
+    src_complete = (run_dir / "complete").exists()
+    if not src_complete and not partial:
+        raise record.RecordError(f"{run_dir}: not complete (finish `make compact` first, or "
+                                 f"pass --partial)")
+    src = record.read_record(run_dir)
+    engine = src.meta.get("engine")
+    if engine not in ("pma", "yade"):
+        raise record.RecordError(f"{run_dir}/meta.json: engine {engine!r}, not pma or yade")
+    base = scene_mod.from_dict(src.meta["scene"], source=f"{run_dir}/meta.json")
+    if base.probes.shear_mode == mode:
+        raise ValueError(f"{run_dir}: already in shear mode {mode!r}")
+    return src, src_complete, base
+
+
+def _up_to_date(run_dir: Path, out: Path, work: Path, src_complete: bool, log) -> bool:
+    """Whether ``out`` is complete and newer than the source record.  An older one is derived
+    again, its work area removed: the probe rows kept there are the old source's."""
+    src_time = (run_dir / ("complete" if src_complete else "steps.csv")).stat().st_mtime
+    if not (out / "complete").exists():
+        return False
+    if (out / "complete").stat().st_mtime >= src_time:
+        log(f"{out}: complete already, newer than {run_dir} (delete it to derive again)")
+        return True
+    log(f"{out}: older than {run_dir}: derived again")
+    shutil.rmtree(work, ignore_errors=True)
+    return False
+
+
+def _shear_prober(engine: str, run_dir: Path, out: Path, sc, names, scene_path: Path,
+                  work: Path, yade: str, log):
+    """reprobe(step, eps33, contact arrays or None) -> the probe rows of ``names`` at probe
+    point ``step`` in ``sc``'s shear mode.  gma.pma's also appends the tangent of that mode
+    to out/tangent.csv and puts its C_hessian, C_affine, C_nonaffine into the arrays."""
+    if engine == "pma":
+        from gma.pma.driver import TangentTable
+        tangents = TangentTable(out / "tangent.csv", set())
+
+        def reprobe(k, eps33, arrays):
+            new, tan, upd = pma_shear_probes(run_dir, k, sc, names, log=log)
+            if arrays is not None and "C_hessian" in arrays:
+                arrays.update(upd)
+            tangents.append(k, eps33, tan)
+            return new
+        return reprobe
+
+    def reprobe(k, eps33, arrays):
+        return yade_shear_probes(run_dir, k, scene_path, names, sc.probes.shear_mode,
+                                 work / f"step_{k:04d}.json", yade=yade,
+                                 threads=int(sc.yade.threads), log=log)
+    return reprobe
+
+
+def _copy_steps(writer, src, step_rows, probe_rows, probe_steps, names, reprobe) -> int:
+    """Every step of the source into ``writer``: its row and contacts copied, at the probe
+    points the probe rows of ``names`` from reprobe, the others copied; returns the number
+    of rows recomputed."""
+    contact_steps = set(src.contact_steps())
+    n_new = 0
+    for srow in step_rows:
+        k = int(srow["step"])
+        arrays = None
+        if k in contact_steps:
+            arrays = src.contacts(k)
+        if k in probe_steps:
+            new = reprobe(k, float(srow["eps33"]), arrays)
+            kept = [r for r in probe_rows if int(r["step"]) == k and r["probe"] not in names]
+            if arrays is not None:
+                writer.write_contacts(k, arrays)
+            writer.append_probes(kept + new)
+            n_new += len(new)
+        elif arrays is not None:
+            writer.write_contacts(k, arrays)
+        writer.append_step(srow)
+    return n_new
 
 
 def main_cli(args) -> int:

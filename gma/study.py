@@ -512,48 +512,62 @@ def run_study(scene_path, runs="runs", reports="reports", mode="default", engine
         rec = run_root / engine
         _check_record(rec, scene)
         points = pick_points(rec, cfg["points"])
-        refs = {}
-        for step, eps in points:
-            if engine == "yade":
-                from gma.record import read_contacts
-                x = np.array(read_contacts(rec / "contacts" / f"step_{step:04d}.npz")
-                             ["positions"], dtype=float)
-            else:
-                from gma.pma.driver import load_checkpoint
-                x = load_checkpoint(rec / "state" / f"step_{step:04d}.npz")
-            ref = reference(scene, x, eps)
-            refs[step] = ref
-            ref_rows.append({"engine": engine, "step": step, "eps33": eps,
-                             **{k: v for k, v in ortho(ref["C"]).items()},
-                             **ref["params"], "displacement_R": ref["displacement_R"],
-                             "energy_change": ref["energy_change"], "residual": ref["residual"],
-                             "seconds": ref["seconds"], "flags": ref["flags"]})
-            log(f"study: {engine} reference at step {step} (eps33 = {eps:g}): relaxed to "
-                f"{ref['residual']:.1e} (moved {ref['displacement_R']:.1e} R, energy "
-                f"{ref['energy_change']:+.1e}), C33 = {ref['C'][2, 2]:.4g} Pa, Kn = "
-                f"{ref['params']['Kn']:.4g} Pa ({ref['seconds']:.1f} s)")
+        refs = _references(scene, engine, rec, points, ref_rows, log)
         if engine == "yade":
             base = yade_baseline(scene)
-            plan = settings_for(base, cfg["yade"])
-            _run_yade_plan(scene, rec, points, refs, plan, base, work, jobs, fresh, add_row, log,
-                           t_start)
+            knobs = cfg["yade"]
+
+            def run_plan(plan, solo=False):
+                _run_yade_plan(scene, rec, points, refs, plan, base, work, jobs, fresh, add_row,
+                               log, t_start, solo=solo)
         else:
             base = pma_baseline(scene)
-            plan = settings_for(base, cfg["pma"])
+            knobs = cfg["pma"]
             pts = {s: PmaPoint(scene, rec, s, e) for s, e in points}
-            _run_pma_plan(pts, refs, plan, base, add_row, log, t_start)
-        if cfg["recommended"]:
-            table = aggregate(normalize_concurrent(pd.DataFrame(point_rows)))
-            best = recommend(table, engine, base, target_c, target_params)
-            changed = {k: v for k, v in best.items() if v != base[k]}
-            plan = [("combined", setting_key(changed) if changed else "baseline", best)]
-            log(f"study: {engine}: the knobs' choices combined, {setting_key(best)}: measuring it")
-            if engine == "yade":
-                _run_yade_plan(scene, rec, points, refs, plan, base, work, jobs, fresh, add_row,
-                               log, t_start, solo=best["threads"] != 1)
-            else:
-                _run_pma_plan(pts, refs, plan, base, add_row, log, t_start)
 
+            def run_plan(plan, solo=False):
+                _run_pma_plan(pts, refs, plan, base, add_row, log, t_start)
+        run_plan(settings_for(base, knobs))
+        if cfg["recommended"]:
+            best = recommend(aggregate(normalize_concurrent(pd.DataFrame(point_rows))), engine,
+                             base, target_c, target_params)
+            changed = {k: v for k, v in best.items() if v != base[k]}
+            log(f"study: {engine}: the knobs' choices combined, {setting_key(best)}: measuring it")
+            # a multi-threaded YADE setting is timed alone, as those of the threads knob are
+            run_plan([("combined", setting_key(changed) if changed else "baseline", best)],
+                     solo=engine == "yade" and best["threads"] != 1)
+    return _write_tables(point_rows, ref_rows, out_dir, mode, target_c, target_params, log,
+                         t_start)
+
+
+def _references(scene, engine: str, rec: Path, points, ref_rows: list, log) -> dict:
+    """{step: reference} at the probe points (rows appended to ``ref_rows``)."""
+    refs = {}
+    for step, eps in points:
+        if engine == "yade":
+            from gma.record import read_contacts
+            x = np.array(read_contacts(rec / "contacts" / f"step_{step:04d}.npz")
+                         ["positions"], dtype=float)
+        else:
+            from gma.pma.driver import load_checkpoint
+            x = load_checkpoint(rec / "state" / f"step_{step:04d}.npz")
+        ref = reference(scene, x, eps)
+        refs[step] = ref
+        ref_rows.append({"engine": engine, "step": step, "eps33": eps,
+                         **{k: v for k, v in ortho(ref["C"]).items()},
+                         **ref["params"], "displacement_R": ref["displacement_R"],
+                         "energy_change": ref["energy_change"], "residual": ref["residual"],
+                         "seconds": ref["seconds"], "flags": ref["flags"]})
+        log(f"study: {engine} reference at step {step} (eps33 = {eps:g}): relaxed to "
+            f"{ref['residual']:.1e} (moved {ref['displacement_R']:.1e} R, energy "
+            f"{ref['energy_change']:+.1e}), C33 = {ref['C'][2, 2]:.4g} Pa, Kn = "
+            f"{ref['params']['Kn']:.4g} Pa ({ref['seconds']:.1f} s)")
+    return refs
+
+
+def _write_tables(point_rows, ref_rows, out_dir: Path, mode, target_c, target_params, log,
+                  t_start) -> Path:
+    """study.csv, study_points.csv and study_reference.csv; returns study.csv's path."""
     points_df = normalize_concurrent(pd.DataFrame(point_rows))
     table = aggregate(points_df)
     mark_recommended(table, target_c, target_params)
