@@ -80,9 +80,11 @@ def path_table(run_dir: Path, engine: str, name: str) -> sf.PathTable:
     if not len(t):
         raise PathDataError(f"{run_dir}/fit.csv: no probe point with fitted parameters")
     state = {v: t[v].to_numpy() for v in (*sf.STATE_VARIABLES, sf.FABRIC_VARIABLE)}
+    last = er.record.steps.iloc[-1]
     return sf.PathTable(name, state, {p: t[p].to_numpy() for p in sf.PARAMS},
                         t[list(ORTHO9)].to_numpy(), t["eps33"].to_numpy(),
-                        lateral_ratio(er.meta))
+                        lateral_ratio(er.meta),
+                        last_stress_ratio=float(last["sigma11"] / last["sigma33"]))
 
 
 def collapse_table(paths) -> pd.DataFrame:
@@ -110,8 +112,11 @@ def _fmt_rms(param: str, v: float) -> str:
 
 def write_paths_report(names, runs="runs", out="reports", engine="pma", name=None) -> dict:
     paths = [path_table(Path(runs) / n / engine, engine, n) for n in names]
-    name = name or "+".join(names)
-    odir = Path(out) / name
+    return report_paths(paths, Path(out) / (name or "+".join(names)), engine)
+
+
+def report_paths(paths, odir: Path, engine: str) -> dict:
+    """odir/paths.md and its tables and figures, from the paths' tables (path_table)."""
     odir.mkdir(parents=True, exist_ok=True)
     col = collapse_table(paths)
     col.to_csv(odir / "paths_collapse.csv", index=False)
@@ -241,19 +246,12 @@ def write_study(scene: str, ratios, containers, sizes=(), runs="runs", out="repo
                 engine="pma") -> dict:
     """reports/<scene>-paths/paths.md: the members of gma.paths (paths, boundary effect, state
     functions, prediction) with their figures and tables."""
-    from gma import paths as paths_mod
     from gma import scene as scene_mod
     base = scene_mod.load(scene_mod.resolve(scene, Path(__file__).resolve().parent.parent / "scenes"))
     name = f"{base.name}-paths"
     odir = Path(out) / name
     odir.mkdir(parents=True, exist_ok=True)
-    found, missing = {}, []
-    for mname, sc in paths_mod.members(base, ratios, containers, sizes, None):
-        key = (sc.loading.lateral_ratio, sc.loading.container, sc.particles.count)
-        try:
-            found[key] = path_table(Path(runs) / mname / engine, engine, mname)
-        except PathDataError as exc:
-            missing.append(f"{mname}: {exc}")
+    found, missing = _member_tables(base, ratios, containers, sizes, runs, engine)
     lines = [f"# Beyond the die: {scene} on {len(set(k[0] for k in found))} strain paths, "
              f"{', '.join(sorted(set(k[1] for k in found)))} ({engine})", ""]
     if missing:
@@ -261,62 +259,93 @@ def write_study(scene: str, ratios, containers, sizes=(), runs="runs", out="repo
         lines += [f"- {m}" for m in missing] + [""]
     N0 = base.particles.count
     res = {"md": odir / "paths.md", "missing": missing}
-    # paths: the stress ratio and the stiffness along each path
-    lines += ["## Paths", "", "| path | container | points | eps33 range | sigma11/sigma33 "
-              "(last) | C33/C11 (last) |", "|---|---|---|---|---|---|"]
-    for (r, c, n), t in sorted(found.items()):
-        if n != N0:
-            continue
-        st = load_engine(Path(runs) / t.name / engine, engine).record.steps.iloc[-1]
-        j11, j33 = ORTHO9.index("C11"), ORTHO9.index("C33")
-        lines.append(f"| r = {r:g} | {c} | {len(t)} | {t.eps33.min():.3f} .. {t.eps33.max():.3f} "
-                     f"| {st['sigma11'] / st['sigma33']:.3f} | {t.C[-1, j33] / t.C[-1, j11]:.3f} |")
-    # boundary effect
-    pairs = {r: (found[(r, "walls", N0)], found[(r, "periodic", N0)])
-             for r in ratios if (r, "walls", N0) in found and (r, "periodic", N0) in found}
-    if pairs:
-        lines += ["", "## Boundary effect: walls against a periodic cell", "",
-                  "At the same volumes and strain path, (walls - periodic) / |periodic| of C and "
-                  "Kn, Ks (the fabric parameters: walls - periodic), median over the probe points "
-                  "(each point's values in paths_boundary.csv):", "",
-                  "| path | " + " | ".join(BOUNDARY_QUANTITIES) + " |",
-                  "|---|" + "---|" * len(BOUNDARY_QUANTITIES)]
-        frames = []
-        for r, (w, p) in pairs.items():
-            bt = boundary_table(w, p).assign(lateral_ratio=r, count=N0)
-            frames.append(bt)
-            cells = [(f"{100 * bt[q].median():+.1f} %" if q in ORTHO9 or q in sf.STIFFNESS_PARAMS
-                      else f"{bt[q].median():+.3f}") for q in BOUNDARY_QUANTITIES]
-            lines.append(f"| r = {r:g} | " + " | ".join(cells) + " |")
-        by_size = {N0: frames[[r for r in pairs].index(0.0)]} if 0.0 in pairs else {}
-        for n in sizes:
-            if (0.0, "walls", n) in found and (0.0, "periodic", n) in found and n != N0:
-                bt = boundary_table(found[(0.0, "walls", n)], found[(0.0, "periodic", n)])
-                frames.append(bt.assign(lateral_ratio=0.0, count=n))
-                by_size[n] = bt
-        pd.concat(frames, ignore_index=True).to_csv(odir / "paths_boundary.csv", index=False)
-        if len(by_size) >= 2:
-            dec = boundary_decay(by_size)
-            lines += ["", "The die's boundary effect against the sphere count (median over the "
-                      "probe points of the largest |relative difference| of C11, C33, C13, C12):", "",
-                      "| N | boundary effect |", "|---|---|"]
-            lines += [f"| {n} | {100 * v:.1f} % |" for n, v in dec["median_normal"].items()]
-            if "exponent" in dec:
-                lines += ["", f"Fitted exponent of N: {dec['exponent']:.2f} (a surface effect "
-                          f"is -1/3); on the N^(-1/3) law the walled die's C is within 5 % of the "
-                          f"periodic one from N = {dec['n_for_5pct_third_law']:.0f} spheres. One "
-                          f"packing per size: the seed spread (make ensemble) is the yardstick."]
-            res["decay"] = dec
-        res["boundary"] = pairs
-    # state functions and prediction, per container
+    lines += _paths_lines(found, N0)
+    boundary_lines, boundary = _boundary_section(found, ratios, sizes, N0, odir)
+    lines += boundary_lines
+    res.update(boundary)
     for c in containers:
         tabs = [found[(r, c, N0)] for r in ratios if (r, c, N0) in found]
         if len(tabs) < 2:
             continue
-        sub = write_paths_report([t.name for t in tabs], runs, out, engine, name=f"{name}/{c}")
+        sub = report_paths(tabs, odir / c, engine)
         lines += ["", f"## State functions and prediction ({c})", "",
                   f"[{c}/paths.md]({c}/paths.md): "]
         lines += (sub["md"].read_text().split("\n", 2)[2]).replace("](paths_", f"]({c}/paths_").split("\n")
         res[c] = sub
     res["md"].write_text("\n".join(lines) + "\n")
     return res
+
+
+def _member_tables(base, ratios, containers, sizes, runs, engine):
+    """({(lateral ratio, container, sphere count): PathTable}, [the members without one])."""
+    from gma import paths as paths_mod
+    found, missing = {}, []
+    for mname, sc in paths_mod.members(base, ratios, containers, sizes, None):
+        key = (sc.loading.lateral_ratio, sc.loading.container, sc.particles.count)
+        try:
+            found[key] = path_table(Path(runs) / mname / engine, engine, mname)
+        except PathDataError as exc:
+            missing.append(f"{mname}: {exc}")
+    return found, missing
+
+
+def _paths_lines(found: dict, count: int) -> list:
+    """The stress ratio and the stiffness along each path of ``count`` spheres."""
+    lines = ["## Paths", "", "| path | container | points | eps33 range | sigma11/sigma33 "
+             "(last) | C33/C11 (last) |", "|---|---|---|---|---|---|"]
+    j11, j33 = ORTHO9.index("C11"), ORTHO9.index("C33")
+    for (r, c, n), t in sorted(found.items()):
+        if n != count:
+            continue
+        lines.append(f"| r = {r:g} | {c} | {len(t)} | {t.eps33.min():.3f} .. {t.eps33.max():.3f} "
+                     f"| {t.last_stress_ratio:.3f} | {t.C[-1, j33] / t.C[-1, j11]:.3f} |")
+    return lines
+
+
+def _boundary_section(found: dict, ratios, sizes, N0: int, odir: Path) -> tuple[list, dict]:
+    """Walls against periodic on every path with both (paths_boundary.csv), and the die's
+    boundary effect against the sphere count; (lines, {"decay", "boundary"} when made)."""
+    pairs = {r: (found[(r, "walls", N0)], found[(r, "periodic", N0)])
+             for r in ratios if (r, "walls", N0) in found and (r, "periodic", N0) in found}
+    if not pairs:
+        return [], {}
+    lines = ["", "## Boundary effect: walls against a periodic cell", "",
+             "At the same volumes and strain path, (walls - periodic) / |periodic| of C and "
+             "Kn, Ks (the fabric parameters: walls - periodic), median over the probe points "
+             "(each point's values in paths_boundary.csv):", "",
+             "| path | " + " | ".join(BOUNDARY_QUANTITIES) + " |",
+             "|---|" + "---|" * len(BOUNDARY_QUANTITIES)]
+    frames = []
+    for r, (w, p) in pairs.items():
+        bt = boundary_table(w, p).assign(lateral_ratio=r, count=N0)
+        frames.append(bt)
+        cells = [(f"{100 * bt[q].median():+.1f} %" if q in ORTHO9 or q in sf.STIFFNESS_PARAMS
+                  else f"{bt[q].median():+.3f}") for q in BOUNDARY_QUANTITIES]
+        lines.append(f"| r = {r:g} | " + " | ".join(cells) + " |")
+    by_size = {N0: frames[[r for r in pairs].index(0.0)]} if 0.0 in pairs else {}
+    for n in sizes:
+        if (0.0, "walls", n) in found and (0.0, "periodic", n) in found and n != N0:
+            bt = boundary_table(found[(0.0, "walls", n)], found[(0.0, "periodic", n)])
+            frames.append(bt.assign(lateral_ratio=0.0, count=n))
+            by_size[n] = bt
+    pd.concat(frames, ignore_index=True).to_csv(odir / "paths_boundary.csv", index=False)
+    res = {}
+    if len(by_size) >= 2:
+        dec = boundary_decay(by_size)
+        lines += _decay_lines(dec)
+        res["decay"] = dec
+    res["boundary"] = pairs
+    return lines, res
+
+
+def _decay_lines(dec: dict) -> list:
+    lines = ["", "The die's boundary effect against the sphere count (median over the "
+             "probe points of the largest |relative difference| of C11, C33, C13, C12):", "",
+             "| N | boundary effect |", "|---|---|"]
+    lines += [f"| {n} | {100 * v:.1f} % |" for n, v in dec["median_normal"].items()]
+    if "exponent" in dec:
+        lines += ["", f"Fitted exponent of N: {dec['exponent']:.2f} (a surface effect "
+                  f"is -1/3); on the N^(-1/3) law the walled die's C is within 5 % of the "
+                  f"periodic one from N = {dec['n_for_5pct_third_law']:.0f} spheres. One "
+                  f"packing per size: the seed spread (make ensemble) is the yardstick."]
+    return lines

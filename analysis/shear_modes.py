@@ -218,6 +218,25 @@ def section(doc, scene: str, runs, out_dir: Path) -> dict:
     """Add the section to ``doc`` (analysis.report.Doc); returns {figure name: path}."""
     doc.h(2, "Shear probes: tilt against slide")
     found = load(scene, runs)
+    _intro(doc, scene)
+    if not _comparable(doc, found, scene):
+        return {}
+    figures = {"shear_modes": fig_modes(found, out_dir / FIG_MODES)}
+    doc.fig(figures["shear_modes"], "Top: the measured shear components and the fit errors "
+            "(C44 and the largest normal one) in both modes. Bottom: the five fitted parameters "
+            "in both modes; crosses: the contact estimates (gma.micro) of a20, a40 (contact "
+            "directions weighted s_n |l|^2) and a'20 (fabric tensor); dotted: the paper's "
+            "limits.")
+    _point_table(doc, found)
+    keys = [(e, m) for e in ENGINES for m in MODES if _fit(found, e, m) is not None]
+    fitted = {k: v for k, v in found.items() if k in keys}
+    _claims_table(doc, fitted, keys)
+    _contacts_list(doc, fitted)
+    figures.update(_sensitivity(doc, found, out_dir))
+    return figures
+
+
+def _intro(doc, scene: str) -> None:
     doc.p("`probes.shear_mode` decides how a shear probe meets the frictionless walls: "
           "**tilt** rotates the walls with the affine deformation (the box becomes a "
           "parallelepiped; the tangent stiffness of the packing), **slide** maps the particles "
@@ -227,28 +246,29 @@ def section(doc, scene: str, runs, out_dir: Path) -> dict:
           f"`runs/{scene}-slide/<engine>/` is derived from the tilt record by re-probing the "
           "shear perturbations of each probe-point checkpoint (`make shear-modes SCENE="
           f"{scene} ENGINE=<engine>`).")
+
+
+def _comparable(doc, found: dict, scene: str) -> bool:
+    """Whether some engine has fit tables in both modes; says which records are missing."""
     have = sorted(f"{ENGINE_LABELS[e]} {m}" for (e, m), (r, _) in found.items() if r.has_fit)
     missing = [f"{ENGINE_LABELS[e]} {m}" for e in ENGINES for m in MODES
                if f"{ENGINE_LABELS[e]} {m}" not in have]
     if not have:
         doc.p("No fit table in either mode: nothing to compare (run `make fit` and `make "
               "shear-modes`).")
-        return {}
+        return False
     if missing:
         doc.p(f"Missing (no record or fit table): {', '.join(missing)}.")
     if not any(_fit(found, e, "tilt") is not None and _fit(found, e, "slide") is not None
                for e in ENGINES):
         doc.p("No engine has fit tables in both modes: no comparison (run `make shear-modes "
               f"SCENE={scene} ENGINE=<engine>`).")
-        return {}
-    figures = {"shear_modes": fig_modes(found, out_dir / FIG_MODES)}
-    doc.fig(figures["shear_modes"], "Top: the measured shear components and the fit errors "
-            "(C44 and the largest normal one) in both modes. Bottom: the five fitted parameters "
-            "in both modes; crosses: the contact estimates (gma.micro) of a20, a40 (contact "
-            "directions weighted s_n |l|^2) and a'20 (fabric tensor); dotted: the paper's "
-            "limits.")
-    # side by side at every point
-    keys = [(e, m) for e in ENGINES for m in MODES if _fit(found, e, m) is not None]
+        return False
+    return True
+
+
+def _point_table(doc, found: dict) -> None:
+    """Tilt against slide at every probe point of each engine with both fits."""
     rows = []
     for eng in ENGINES:
         t, s = _fit(found, eng, "tilt"), _fit(found, eng, "slide")
@@ -268,49 +288,59 @@ def section(doc, scene: str, runs, out_dir: Path) -> dict:
               "TI component; contacts: gma.micro's a20 / a40 / a'20, the same in both modes):")
         doc.table(["engine", "eps33", "C44", "C66", "a20", "a40", "a'20", "contacts",
                    "err C44 %", "err C11 %", "err C33 %"], rows)
-    # claims
-    crows = claim_rows({k: v for k, v in found.items() if k in keys})
+
+
+def _claims_table(doc, fitted: dict, keys: list) -> None:
+    crows = claim_rows(fitted)
     doc.p("Which mode reproduces which claim of the paper (thresholds of `analysis/claims.py`):")
     doc.table(["claim (paper)", "test"] + [f"{ENGINE_LABELS[e]}, {m}" for e, m in keys],
               [[n, t] + [f"**{o[k].verdict}**: {o[k].value}" for k in keys]
                for n, t, o in crows])
-    # contacts
-    agr = micro_agreement({k: v for k, v in found.items() if k in keys})
-    if agr:
-        lines = []
-        for eng in ENGINES:
-            by = {m: d for e, m, d, _ in agr if e == eng}
-            if not by:
-                continue
-            parts = []
-            for p in MICRO_PARAMS:
-                vals = {m: by[m].get(p, math.nan) for m in by}
-                ok = {m: v for m, v in vals.items() if math.isfinite(v)}
-                best = min(ok, key=ok.get) if ok else "n/a"
-                parts.append(f"{p}: " + ", ".join(f"{m} {_g(v)}" for m, v in vals.items())
-                             + f" (closer: {best})")
-            lines.append(f"{ENGINE_LABELS[eng]}: mean |fit - contacts| over the points, "
-                         + "; ".join(parts))
-        doc.p("Which fit agrees with what the contacts say (gma.micro):")
-        doc.ul(lines)
-    # sensitivity
+
+
+def _contacts_list(doc, fitted: dict) -> None:
+    """Per engine and fabric parameter: which mode's fit is closer to the contacts'."""
+    agr = micro_agreement(fitted)
+    if not agr:
+        return
+    lines = []
+    for eng in ENGINES:
+        by = {m: d for e, m, d, _ in agr if e == eng}
+        if not by:
+            continue
+        parts = []
+        for p in MICRO_PARAMS:
+            vals = {m: by[m].get(p, math.nan) for m in by}
+            ok = {m: v for m, v in vals.items() if math.isfinite(v)}
+            best = min(ok, key=ok.get) if ok else "n/a"
+            parts.append(f"{p}: " + ", ".join(f"{m} {_g(v)}" for m, v in vals.items())
+                         + f" (closer: {best})")
+        lines.append(f"{ENGINE_LABELS[eng]}: mean |fit - contacts| over the points, "
+                     + "; ".join(parts))
+    doc.p("Which fit agrees with what the contacts say (gma.micro):")
+    doc.ul(lines)
+
+
+def _sensitivity(doc, found: dict, out_dir: Path) -> dict:
+    """The shear sensitivity of the tilt records that have one: figure and table."""
     sens = [(e, v[1]) for (e, m), v in found.items() if m == "tilt" and v[1] is not None
             and len(v[1])]
-    if sens:
-        figures["shear_sensitivity"] = fig_sensitivity(found, out_dir / FIG_SENS)
-        doc.p("Sensitivity (gma.sensitivity, `python -m gma sensitivity RUN_DIR`): the tilt "
-              "record's measured C44, C55, C66 scaled by s, everything else kept, refitted.")
-        doc.fig(figures["shear_sensitivity"], "Fitted a20, a40 and the largest TI fit error "
-                "against the shear scale s, one line per probe point (colour: eps33).")
-        srows = []
-        for eng, s in sens:
-            for fac, g in s.groupby("factor", sort=False):
-                dense = g[g["eps33"] == g["eps33"].max()].iloc[0]
-                srows.append([ENGINE_LABELS[eng], _g(fac), f"{_g(g['a20'].median())} "
-                              f"[{_g(g['a20'].min())}, {_g(g['a20'].max())}]",
-                              f"{_g(g['a40'].median())} [{_g(g['a40'].min())}, "
-                              f"{_g(g['a40'].max())}]", _g(dense["a20"]), _g(dense["a40"]),
-                              _g(100 * g["max_err"].max(), 2)])
-        doc.table(["engine", "shear scale s", "a20 median [min, max]", "a40 median [min, max]",
-                   "a20 densest", "a40 densest", "max fit error %"], srows)
+    if not sens:
+        return {}
+    figures = {"shear_sensitivity": fig_sensitivity(found, out_dir / FIG_SENS)}
+    doc.p("Sensitivity (gma.sensitivity, `python -m gma sensitivity RUN_DIR`): the tilt "
+          "record's measured C44, C55, C66 scaled by s, everything else kept, refitted.")
+    doc.fig(figures["shear_sensitivity"], "Fitted a20, a40 and the largest TI fit error "
+            "against the shear scale s, one line per probe point (colour: eps33).")
+    srows = []
+    for eng, s in sens:
+        for fac, g in s.groupby("factor", sort=False):
+            dense = g[g["eps33"] == g["eps33"].max()].iloc[0]
+            srows.append([ENGINE_LABELS[eng], _g(fac), f"{_g(g['a20'].median())} "
+                          f"[{_g(g['a20'].min())}, {_g(g['a20'].max())}]",
+                          f"{_g(g['a40'].median())} [{_g(g['a40'].min())}, "
+                          f"{_g(g['a40'].max())}]", _g(dense["a20"]), _g(dense["a40"]),
+                          _g(100 * g["max_err"].max(), 2)])
+    doc.table(["engine", "shear scale s", "a20 median [min, max]", "a40 median [min, max]",
+               "a20 densest", "a40 densest", "max fit error %"], srows)
     return figures

@@ -62,6 +62,9 @@ class PathTable:
     C: np.ndarray                    # (n, 9) measured components in ORTHO9 order, Pa
     eps33: np.ndarray = field(default_factory=lambda: np.zeros(0))
     lateral_ratio: float = math.nan
+    # sigma11/sigma33 at the record's last step, where the path ends (past the last probe
+    # point when that one is left out)
+    last_stress_ratio: float = math.nan
 
     def __len__(self) -> int:
         return len(self.C)
