@@ -600,10 +600,8 @@ def _variation_section(doc: Doc, sr: SceneRuns, scene: str, runs, out_dir: Path)
           "noise), and YADE minus pma on the same packing (engine). C, Kn, Ks in MPa.")
     rows = []
     for _, r in tab.iterrows():
-        q = r["quantity"]
-        sc = 1e-6 if q.startswith(("C", "K")) else 1.0
-        rows.append([q, f"{_g(r.get('sd_seed', math.nan) * sc, 3)} ({int(r.get('n_seed', 0))})",
-                     f"{_g(r.get('sd_path', math.nan) * sc, 3)} ({int(r.get('n_path', 0))})"]
+        sc = _variation_unit(r["quantity"])
+        rows.append([r["quantity"], _sd_cell(r, "seed"), _sd_cell(r, "path")]
                     + [f"{_g(r[f'minimiser_bias_{t}'] * sc, 3)} +/- "
                        f"{_g(r[f'minimiser_bias_sem_{t}'] * sc, 2)} ({int(r[f'n_minimiser_{t}'])})"
                        for t in tags]
@@ -618,12 +616,19 @@ def _variation_section(doc: Doc, sr: SceneRuns, scene: str, runs, out_dir: Path)
               "and over its path members (the same packing moved by 1e-9 R; `gma.variation "
               "--engine yade`), C, Kn, Ks in MPa; few members, so rough.")
         doc.table(["quantity", "seed sd (n)", "path sd (n)", "dominant"],
-                  [[r["quantity"],
-                    f"{_g(r.get('sd_seed', math.nan) * (1e-6 if r['quantity'][0] in 'CK' else 1), 3)}"
-                    f" ({int(r.get('n_seed', 0))})",
-                    f"{_g(r.get('sd_path', math.nan) * (1e-6 if r['quantity'][0] in 'CK' else 1), 3)}"
-                    f" ({int(r.get('n_path', 0))})", r["dominant"]]
+                  [[r["quantity"], _sd_cell(r, "seed"), _sd_cell(r, "path"), r["dominant"]]
                    for _, r in ytab.iterrows()])
+
+
+def _variation_unit(quantity: str) -> float:
+    """The factor to the variation tables' units: C, Kn, Ks in MPa, the fabric as it is."""
+    return 1e-6 if quantity.startswith(("C", "K")) else 1.0
+
+
+def _sd_cell(row, source: str) -> str:
+    """'sd (n)' of a variation table row over ``source`` (seed or path members)."""
+    sd = row.get(f"sd_{source}", math.nan) * _variation_unit(row["quantity"])
+    return f"{_g(sd, 3)} ({int(row.get(f'n_{source}', 0))})"
 
 
 def _determined_section(doc: Doc, sr: SceneRuns) -> None:
