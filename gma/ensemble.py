@@ -25,8 +25,11 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 
 
-def member_name(scene: str, seed: int, count: int, base_count: int) -> str:
-    return f"{scene}-seed{seed}" + ("" if count == base_count else f"-n{count}")
+def member_name(scene: str, variant: str, count: int, base_count: int) -> str:
+    """The run directory name of a member: ``<scene>-<variant>`` (``seed<s>`` here,
+    ``r<r>-<container>`` in gma.paths), with ``-n<count>`` when its sphere count is not the
+    scene's."""
+    return f"{scene}-{variant}" + ("" if count == base_count else f"-n{count}")
 
 
 def members(base, seeds, sizes, pma_probes=None):
@@ -39,7 +42,7 @@ def members(base, seeds, sizes, pma_probes=None):
     extra = {"pma": {"probes": pma_probes}} if pma_probes else {}
     for n in (sizes or [base.particles.count]):
         for s in seeds:
-            name = member_name(base.name, s, n, base.particles.count)
+            name = member_name(base.name, f"seed{s}", n, base.particles.count)
             out.append((name, base.with_changes(scene={"name": name},
                                                 particles={"seed": int(s), "count": int(n)},
                                                 **extra)))

@@ -22,6 +22,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from gma.ensemble import member_name
+
 REPO = Path(__file__).resolve().parent.parent
 
 
@@ -45,10 +47,6 @@ def same_volume_strain(eps33: float, ratio: float) -> float:
     return round(0.5 * (lo + hi), 6)
 
 
-def member_name(scene: str, ratio: float, container: str, count: int, base_count: int) -> str:
-    return f"{scene}-r{ratio:g}-{container}" + ("" if count == base_count else f"-n{count}")
-
-
 def member_scene(base, ratio: float, container: str, count: int | None = None,
                  pma_probes: str | None = "hessian"):
     """The base scene on path ``ratio`` in ``container``: probe points and final strain at the
@@ -57,7 +55,7 @@ def member_scene(base, ratio: float, container: str, count: int | None = None,
     final = same_volume_strain(base.loading.final_eps33, ratio)
     n_steps = len(base.compaction_steps()) - 1
     probes = [same_volume_strain(e, ratio) for e in base.loading.probe_eps33]
-    changes = {"scene": {"name": member_name(base.name, ratio, container, count,
+    changes = {"scene": {"name": member_name(base.name, f"r{ratio:g}-{container}", count,
                                              base.particles.count)},
                "particles": {"count": count},
                "loading": {"lateral_ratio": float(ratio), "container": container,
