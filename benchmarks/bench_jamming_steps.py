@@ -39,6 +39,7 @@ import argparse
 import csv
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -49,9 +50,10 @@ sys.path.insert(0, str(REPO))
 from gma import scene as scene_mod  # noqa: E402
 from gma.packing import load_packing  # noqa: E402
 from gma.pma import driver, kernel  # noqa: E402
+from gma.pma.minimize import NewtonOptions, set_dot_product  # noqa: E402
 from gma.pma.system import System  # noqa: E402
 
-# name -> (extra relax options on top of relax_increment's, scene [pma] overrides)
+# name -> (NewtonOptions fields on top of relax_increment's, scene [pma] overrides)
 CANDIDATES = {
     # the default: L-BFGS until the residual is below first_order_until (1e-5), then Newton
     "baseline": ({}, {}),
@@ -68,11 +70,8 @@ CANDIDATES = {
 
 
 def relax(system, x, sc, extra):
-    fou = sc.pma.first_order_until
-    kw = dict(first_order_until=fou if fou > 0 else None,
-              energy_floor=driver.unjammed_floor(system), **driver.first_order_options(sc))
-    kw.update(extra)
-    return system.relax(x, sc.pma.tolerance, sc.pma.max_iterations, **kw)
+    options = driver.increment_options(sc, driver.unjammed_floor(system))
+    return system.relax(x, sc.pma.tolerance, replace(options, **extra))
 
 
 def starts(run: Path, steps, half: bool, scene=None, packing=None):
@@ -135,23 +134,22 @@ def main(argv=None):
 def dot_check(sc, radii, case, n):
     """n L-BFGS evaluations (one burst, no Newton) from the case's start, with minimize's own
     dot products and with numpy's ``a @ b`` (threaded BLAS): seconds and final energy of each."""
-    from gma.pma import minimize
     label, e0, e1, x_prev = case
     A0, c0, _, _ = driver.compaction_die(sc.box0, e0)
     A, c, pts, nrm = driver.compaction_die(sc.box0, e1)
     x = driver.map_to_die(A0, c0, x_prev, A, c)
-    own = minimize._dot
-    for name, dot in (("own loop", own), ("numpy a @ b", lambda a, b: float(a @ b))):
-        minimize._dot = dot
+    options = NewtonOptions(max_iterations=1, first_order_until=sc.pma.first_order_until,
+                            first_order_iterations=n)
+    for name, kind in (("own loop", "own"), ("numpy a @ b", "blas")):
+        previous = set_dot_product(kind)
         try:
             s = System(radii, kernel.Law.from_scene(sc), pts, nrm, c)
             s.fun(x.ravel())          # compiled kernels loaded before the clock starts
             t = time.perf_counter()
-            r = s.relax(x, sc.pma.tolerance, 1, first_order_until=sc.pma.first_order_until,
-                        first_order_iterations=n)
+            r = s.relax(x, sc.pma.tolerance, options)
             dt = time.perf_counter() - t
         finally:
-            minimize._dot = own
+            set_dot_product(previous)
         print(f"{label} {name:>12}: {r.fallback_iterations} L-BFGS evaluations, {dt:.2f} s "
               f"({1e3 * dt / max(r.evaluations, 1):.2f} ms per evaluation), E = {r.energy:.6e} J",
               flush=True)

@@ -44,6 +44,7 @@ from gma.conventions import PROBE_SETS, strain_tensor  # noqa: E402
 from gma.packing import load_packing, packing_for_scene  # noqa: E402
 from gma.pma import driver, kernel  # noqa: E402
 from gma.pma import linalg  # noqa: E402
+from gma.pma.minimize import NewtonOptions  # noqa: E402
 from gma.pma.system import System  # noqa: E402
 
 
@@ -144,7 +145,8 @@ def bench(name: str, eps_target: float, increment: float | None, full: bool,
     if save_state:
         np.save(save_state, x)
     # probes at +h, Newton from the affine map, the equilibrium factor (the tangent's) reused
-    r0 = s.relax(x, sc.pma.tolerance, sc.pma.max_iterations)
+    newton = NewtonOptions(max_iterations=sc.pma.max_iterations)
+    r0 = s.relax(x, sc.pma.tolerance, newton)
     r0.factor = tan.factor
     probe_t, probe_it = [], []
     for pname, unit in PROBE_SETS[sc.probes.set]:
@@ -153,7 +155,7 @@ def bench(name: str, eps_target: float, increment: float | None, full: bool,
         p2, n2 = geometry.walls(A2, c2)
         s.set_walls(p2, n2, c2)
         t = time.perf_counter()
-        r = s.relax(x2, sc.pma.tolerance, sc.pma.max_iterations, factor=r0.factor)
+        r = s.relax(x2, sc.pma.tolerance, newton, factor=r0.factor)
         probe_t.append(time.perf_counter() - t)
         probe_it.append(r.iterations)
         A_, c_, p_, n_ = driver.compaction_die(sc.box0, path[-1])

@@ -89,7 +89,7 @@ import numpy as np
 
 from gma import geometry, hertz
 from gma.pma import periodic
-from gma.pma.minimize import minimize
+from gma.pma.minimize import NewtonOptions, minimize
 
 # The project's paper material (scenes/paper.toml).  Exponents do not depend on it; the
 # moduli and the pressure scale as n_H / R^(1/2) = E / (3 (1 - nu^2)) sqrt(2).
@@ -202,10 +202,11 @@ def relax(system, x, tol: float, max_iterations: int = MAX_ITERATIONS) -> Relaxe
     t0 = time.perf_counter()
     n, R = system.n, system.radius
     floor = geometry.unjammed_energy_floor(n, system.n_h, R)
+    options = NewtonOptions(max_iterations=max_iterations, block=3, first_order_until=1e-3,
+                            energy_floor=floor)
     r = minimize(system.fun, system.hess, np.asarray(x, dtype=float).ravel(), system.residual,
-                 tol, max_iterations=max_iterations, split=system.split, block=3,
-                 hess_psd=system.hess_psd, max_step=0.25 * R, x_scale=R,
-                 first_order_until=1e-3, energy_floor=floor)
+                 tol, options, split=system.split, hess_psd=system.hess_psd, x_scale=R,
+                 max_step=0.25 * R)
     res = system.residual(r.x, r.grad)
     state = geometry.classify_state(r.energy, n, system.n_h, R, res, tol)
     return Relaxed(r.x.reshape(n, 3), state, float(r.energy), float(res),

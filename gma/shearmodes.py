@@ -83,6 +83,7 @@ def pma_shear_probes(run_dir, step: int, sc, names, log=None) -> tuple[list, obj
     contact-file updates)."""
     from gma.packing import load_packing
     from gma.pma import driver, kernel
+    from gma.pma.minimize import NewtonOptions
     from gma.pma.system import System
 
     run_dir = Path(run_dir)
@@ -109,7 +110,9 @@ def pma_shear_probes(run_dir, step: int, sc, names, log=None) -> tuple[list, obj
                 de = [pr.magnitude * sign * float(u) for u in unit[name]]
                 A2, c2, x2 = geometry.deform(A, c, x, strain_tensor(de), mode)
                 system.set_walls(*geometry.walls(A2, c2), c2)
-                r = system.relax(x2, sc.pma.tolerance, sc.pma.max_iterations, factor=tan.factor)
+                r = system.relax(x2, sc.pma.tolerance,
+                                 NewtonOptions(max_iterations=sc.pma.max_iterations),
+                                 factor=tan.factor)
                 xr = r.x.reshape(-1, 3)
                 driver.check_state(system, xr, f"step {step}, probe {name} {sign:+d} ({mode})")
                 cc = system.contacts(xr)

@@ -211,7 +211,7 @@ def reference(scene, positions, eps33: float, log=print) -> dict:
     system = System(np.full(len(positions), R), law, pts, nrm, c)
     x0 = np.asarray(positions, dtype=float)
     e0 = sum(kernel.energies(system.contacts(x0), law))
-    r = system.relax(x0, REFERENCE_TOLERANCE, 500)
+    r = system.relax(x0, REFERENCE_TOLERANCE)
     x = r.x.reshape(-1, 3)
     V = geometry.volume(A)
     tan = system.tangent(x, V, scene.probes.shear_mode)

@@ -70,9 +70,10 @@ def test_minimisers_stop_at_the_energy_floor():
     x0 = np.array([[2 * R, 2 * R, 3 * R + 0.5e-4 * R], [2 * R, 2 * R, 5 * R - 0.5e-4 * R]])
     floor = 1e-6 * 0.4 * N_H * (1e-4 * R) ** 2.5
     assert s.fun(x0.ravel())[0] > 1e5 * floor
-    for r in (s.relax(x0, 1e-14, energy_floor=floor),
-              minimize.fire(s.fun, x0.ravel(), s.residual, 1e-14, hess=s.hess_psd,
-                            max_step=0.25 * R, energy_floor=floor)):
+    for r in (s.relax(x0, 1e-14, minimize.NewtonOptions(energy_floor=floor)),
+              minimize.fire(s.fun, x0.ravel(), s.residual, 1e-14,
+                            minimize.FireOptions(energy_floor=floor), hess=s.hess_psd,
+                            max_step=0.25 * R)):
         assert r.below_floor and r.energy < floor, r.message
 
 

@@ -15,6 +15,7 @@ from gma import geometry, hertz
 from gma.conventions import strain_tensor
 from gma.pma import kernel
 from gma.pma import periodic as P
+from gma.pma.minimize import NewtonOptions
 from gma.tensors import VOIGT_WEIGHTS, tensor_norm
 
 E_, NU, R = 7e9, 0.3, 250e-6
@@ -59,7 +60,7 @@ def _packing(n=200, phi=0.66, seed=1, H=None):
     rng = np.random.default_rng(seed)
     x = rng.uniform(0, 1, (n, 3)) @ H.T
     s = P.PeriodicSystem(np.full(n, R), N_H, H)
-    r = s.relax(x, 1e-12, max_iterations=200, first_order_until=1e-3)
+    r = s.relax(x, 1e-12, NewtonOptions(max_iterations=200, first_order_until=1e-3))
     assert r.converged, r.message
     return s, r.x.reshape(n, 3)
 
@@ -74,7 +75,7 @@ def _relaxed_energy(s, x, e, tol=1e-12):
     at that cell.  Returns (energy, the strained system, its relaxed positions)."""
     s2 = P.PeriodicSystem(s.radii, s.n_h, s.H)
     x2 = s2.deform(x, strain_tensor(e))
-    r = s2.relax(x2, tol, max_iterations=100)
+    r = s2.relax(x2, tol, NewtonOptions(max_iterations=100))
     assert r.converged, r.message
     return r.energy, s2, r.x.reshape(-1, 3)
 
@@ -520,7 +521,7 @@ def test_isotropic_compression_keeps_the_tangent_symmetric():
     h = 1e-6
     for step in range(3):
         x = s.deform(x, 4e-3 * np.eye(3))
-        r = s.relax(x, 1e-12, max_iterations=200, first_order_until=1e-3)
+        r = s.relax(x, 1e-12, NewtonOptions(max_iterations=200, first_order_until=1e-3))
         assert r.converged, r.message
         x = r.x.reshape(n, 3)
         t = s.tangent(x)

@@ -2,13 +2,15 @@
 minimiser's own L-BFGS against scipy's L-BFGS-B."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from gma import geometry
 from gma.conventions import strain_tensor
 from gma.pma import compiled, driver, kernel
-from gma.pma.minimize import FIRST_ORDER, NEEDS_HESSIAN, minimize
+from gma.pma.minimize import FIRST_ORDER, NEEDS_HESSIAN, FireOptions, NewtonOptions, minimize
 from gma.pma.system import System
 
 E_, NU, R = 7e9, 0.3, 250e-6
@@ -129,15 +131,15 @@ def test_first_order_methods_find_the_rosenbrock_minimum(method):
     x0 = np.full(40, -0.5)
     # FIRE needs the curvature for its time step; the others ignore it
     hess = _rosenbrock_hessian if method in NEEDS_HESSIAN else None
-    res = minimize(fun, hess, x0, lambda x, g: float(np.abs(g).max()), 1e-8, max_iterations=0,
-                   first_order_until=1e-8, first_order_iterations=20000, x_scale=1.0, block=1,
-                   first_order=method)
+    options = NewtonOptions(max_iterations=0, first_order_until=1e-8,
+                            first_order_iterations=20000, block=1, first_order=method)
+    res = minimize(fun, hess, x0, lambda x, g: float(np.abs(g).max()), 1e-8, options,
+                   x_scale=1.0)
     assert res.converged, res.message
     np.testing.assert_allclose(res.x, 1.0, atol=1e-6)
     assert 0 < res.fallback_iterations <= 20000
-    short = minimize(fun, hess, x0, lambda x, g: float(np.abs(g).max()), 1e-8, max_iterations=0,
-                     first_order_until=1e-8, first_order_iterations=50, x_scale=1.0, block=1,
-                     first_order=method)
+    short = minimize(fun, hess, x0, lambda x, g: float(np.abs(g).max()), 1e-8,
+                     replace(options, first_order_iterations=50), x_scale=1.0)
     # scipy's L-BFGS-B checks its budget between iterations, so it may end a line search past it
     assert not short.converged
     assert short.fallback_iterations <= 50 + (5 if method == "scipy-lbfgsb" else 0)
@@ -146,4 +148,18 @@ def test_first_order_methods_find_the_rosenbrock_minimum(method):
 
 def test_minimize_rejects_an_unknown_first_order_method():
     with pytest.raises(ValueError, match="first_order 'newton-cg' is not one of"):
-        minimize(_rosenbrock(), None, np.zeros(40), lambda x, g: 0.0, 1e-8, first_order="newton-cg")
+        NewtonOptions(first_order="newton-cg")
+
+
+@pytest.mark.parametrize("cls, knobs, message", [
+    (NewtonOptions, {"max_iterations": -1}, "max_iterations = -1 is negative"),
+    (NewtonOptions, {"first_order_stall": -5}, "first_order_stall = -5 is negative"),
+    (NewtonOptions, {"block": 0}, "block = 0, at least 1"),
+    (NewtonOptions, {"lbfgs_memory": 0}, "lbfgs_memory = 0, at least 1"),
+    (NewtonOptions, {"first_order_until": -1e-5}, "first_order_until = -1e-05"),
+    (FireOptions, {"max_iterations": -1}, "max_iterations = -1 is negative"),
+    (FireOptions, {"f_dec": 1.5}, "f_dec = 1.5"),
+])
+def test_options_reject_values_out_of_range(cls, knobs, message):
+    with pytest.raises(ValueError, match=message):
+        cls(**knobs)

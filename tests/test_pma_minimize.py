@@ -2,6 +2,8 @@
 an unjammed state, huge overlaps near relative density 0.99."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -9,7 +11,7 @@ import scipy.sparse as sp
 from gma import geometry, hertz
 from gma.conventions import strain_tensor
 from gma.pma import driver, kernel
-from gma.pma.minimize import minimize
+from gma.pma.minimize import NewtonOptions, minimize
 from gma.pma.system import System
 
 E_, NU, R = 7e9, 0.3, 250e-6
@@ -36,7 +38,8 @@ def test_minimize_knows_no_physics_quadratic_and_nonconvex():
         d = (x - target)[dofs]
         return sp.diags(12 * d ** 2 - 1.0, format="csc")
 
-    res = minimize(fun, hess, target + 0.05, lambda x, g: float(np.abs(g).max()), 1e-12, block=1)
+    res = minimize(fun, hess, target + 0.05, lambda x, g: float(np.abs(g).max()), 1e-12,
+                   NewtonOptions(block=1))
     assert res.converged and res.residual <= 1e-12
     np.testing.assert_allclose(np.abs(res.x - target), 0.5, rtol=1e-9)   # minima at |d| = 1/2
     assert res.max_shift > 0        # the start was in the negative curvature region
@@ -85,7 +88,7 @@ def _jammed_tiny(tiny_scene, tiny_packing, eps=0.30, inc=0.03):
         A, c, pts, nrm = driver.compaction_die(tiny_scene.box0, e)
         x = driver.map_to_die(Ap, cp, x, A, c)
         s.set_walls(pts, nrm, c)
-        r = s.relax(x, TOL, first_order_until=1e-5)
+        r = s.relax(x, TOL, NewtonOptions(first_order_until=1e-5))
         assert r.converged, (e, r.message)
         x = r.x.reshape(-1, 3)
         Ap, cp = A, c
@@ -130,7 +133,7 @@ def test_unjammed_state_gives_zero_stiffness_cleanly(tiny_scene, tiny_packing):
     A, c, pts, nrm = driver.compaction_die(tiny_scene.box0, 0.02)
     x = driver.map_to_die(Ap, cp, tiny_packing.positions, A, c)
     s = System(tiny_packing.radii, law, pts, nrm, c)
-    r = s.relax(x, TOL, first_order_until=1e-5)
+    r = s.relax(x, TOL, NewtonOptions(first_order_until=1e-5))
     assert r.converged
     xr = r.x.reshape(-1, 3)
     assert s.rattlers(xr).all()
@@ -190,9 +193,10 @@ def _newton_with_a_wrong_hessian(scale: float, max_crawl: int):
     def wrong_hess(x, dofs):
         return sp.diags(2.0 * scale * w[dofs], format="csc")
 
+    options = NewtonOptions(max_crawl=max_crawl, block=1, first_order_until=1e-30,
+                            first_order_iterations=3, max_iterations=200, extrapolate=False)
     return minimize(fun, wrong_hess, np.ones(40), lambda x, g: float(np.abs(g).max()), 1e-12,
-                    max_crawl=max_crawl, block=1, first_order_until=1e-30,
-                    first_order_iterations=3, max_iterations=200, extrapolate=False)
+                    options)
 
 
 def test_crawling_newton_stops_once_the_first_order_budget_is_spent():
@@ -221,17 +225,42 @@ def test_stalled_newton_stops_once_the_first_order_budget_is_spent():
 def test_own_dot_product_is_numpys_to_round_off():
     """minimize's dot products are its own single-threaded loop (not BLAS): the same value as
     numpy's to round-off, at the paper scale's size and at the edges (empty, one entry, a
-    strided view)."""
+    strided view); so are the others set_dot_product offers."""
     from gma.pma import minimize as mz
     rng = np.random.default_rng(3)
     for n in (0, 1, 7, 22071):
         a, b = rng.normal(size=n), rng.normal(size=n)
         ref = float(np.dot(a, b))
         scale = float(np.abs(a) @ np.abs(b)) or 1.0
-        for dot in (mz._dot, mz._dot_einsum):
-            assert abs(dot(a, b) - ref) <= 1e-13 * scale, (n, dot)
+        for kind, dot in mz.DOT_PRODUCTS.items():
+            assert abs(dot(a, b) - ref) <= 1e-13 * scale, (n, kind)
     a = rng.normal(size=(100, 3))
-    assert mz._dot(a[:, 1], a[:, 2]) == pytest.approx(float(a[:, 1] @ a[:, 2]), rel=1e-13)
+    own = mz.DOT_PRODUCTS["own"]
+    assert own(a[:, 1], a[:, 2]) == pytest.approx(float(a[:, 1] @ a[:, 2]), rel=1e-13)
+
+
+def test_set_dot_product_swaps_the_loops_dot_product_and_restores_it():
+    """set_dot_product: another dot product for every later call (the A/B of
+    benchmarks/bench_jamming_steps.py --dot-check), the previous kind returned to restore it;
+    an unknown kind is refused.  On a quadratic every kind converges."""
+    from gma.pma import minimize as mz
+    d = np.linspace(1.0, 4.0, 40)
+
+    def fun(x):
+        return float(0.5 * np.sum(d * x * x)), d * x
+
+    options = NewtonOptions(block=1, max_iterations=0, first_order_until=1e-10)
+    for kind in mz.DOT_PRODUCTS:
+        previous = mz.set_dot_product(kind)
+        try:
+            assert previous == "own"
+            r = minimize(fun, None, np.ones(40), lambda x, g: float(np.abs(g).max()), 1e-10,
+                         options, x_scale=1.0)
+        finally:
+            assert mz.set_dot_product(previous) == kind
+        assert r.converged and r.fallback_iterations > 0, (kind, r.message)
+    with pytest.raises(ValueError, match="'mkl' is not one of"):
+        mz.set_dot_product("mkl")
 
 
 def _tiny_path(tiny_scene, tiny_packing, eps_to, inc=0.005):
@@ -263,10 +292,12 @@ def test_stalled_lbfgs_hands_over_to_newton_just_above_jamming(tiny_scene, tiny_
     A, c, pts, nrm = driver.compaction_die(sc.box0, 0.045)
     x = driver.map_to_die(Ap, cp, x, A, c)
     s.set_walls(pts, nrm, c)
-    kw = dict(first_order_until=sc.pma.first_order_until, energy_floor=driver.unjammed_floor(s),
-              first_order_iterations=sc.pma.first_order_iterations)
-    ref = s.relax(x, sc.pma.tolerance, sc.pma.max_iterations, **kw)
-    new = s.relax(x, sc.pma.tolerance, sc.pma.max_iterations, first_order_stall=stall, **kw)
+    options = NewtonOptions(max_iterations=sc.pma.max_iterations,
+                            first_order_until=sc.pma.first_order_until,
+                            energy_floor=driver.unjammed_floor(s),
+                            first_order_iterations=sc.pma.first_order_iterations)
+    ref = s.relax(x, sc.pma.tolerance, options)
+    new = s.relax(x, sc.pma.tolerance, replace(options, first_order_stall=stall))
     for r in (ref, new):
         assert r.converged and r.residual <= sc.pma.tolerance, r.message
         assert not r.below_floor
@@ -295,9 +326,10 @@ def test_stall_test_leaves_a_converging_lbfgs_alone():
     def res(x, g):
         return float(np.abs(g).max())
 
-    kw = dict(block=1, first_order_until=1e-10, first_order_iterations=500, x_scale=1.0)
-    a = minimize(fun, hess, np.zeros(40), res, 1e-12, **kw)
-    b = minimize(fun, hess, np.zeros(40), res, 1e-12, first_order_stall=20, **kw)
+    options = NewtonOptions(block=1, first_order_until=1e-10, first_order_iterations=500)
+    a = minimize(fun, hess, np.zeros(40), res, 1e-12, options, x_scale=1.0)
+    b = minimize(fun, hess, np.zeros(40), res, 1e-12, replace(options, first_order_stall=20),
+                 x_scale=1.0)
     assert a.converged and b.converged
     assert a.fallback_iterations == b.fallback_iterations and a.factorizations == b.factorizations
     np.testing.assert_array_equal(a.x, b.x)

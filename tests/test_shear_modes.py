@@ -152,7 +152,7 @@ def test_slide_tangent_matches_slide_probe_relaxations_off_equilibrium_walls(tin
     def relaxed(de):
         A2, c2, x2 = geometry.deform(A, c, x, np.array(de), "slide")
         s.set_walls(*geometry.walls(A2, c2), c2)
-        r = s.relax(x2, 1e-10, 500)
+        r = s.relax(x2, 1e-10)
         s.set_walls(pts, nrm, c)
         return sum(kernel.energies(s.contacts(r.x.reshape(-1, 3)), law))
 

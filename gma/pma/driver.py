@@ -51,6 +51,7 @@ from gma.compaction import Divergence
 from gma.conventions import PROBE_SETS, STRAIN_COLUMNS, probe_signs, strain_tensor
 from gma.packing import validate_packing
 from gma.pma import kernel, minimize
+from gma.pma.minimize import NewtonOptions
 from gma.pma.system import VOIGT_WEIGHTS, System
 
 ENGINE = "pma"
@@ -94,10 +95,8 @@ def classify(system: System, m: dict, scene) -> str:
 def relax_increment(system: System, x, scene):
     """Relax a compaction increment (or an unjammed probe) with the scene's pma budget; it
     stops as soon as the energy is below the unjammed floor (unjammed_floor)."""
-    fou = scene.pma.first_order_until
-    return system.relax(x, scene.pma.tolerance, scene.pma.max_iterations,
-                        first_order_until=fou if fou > 0 else None,
-                        energy_floor=unjammed_floor(system), **first_order_options(scene))
+    return system.relax(x, scene.pma.tolerance,
+                        increment_options(scene, unjammed_floor(system)))
 
 
 def relax_state(system: System, x, scene, volume: float):
@@ -111,11 +110,22 @@ def relax_state(system: System, x, scene, volume: float):
     return xr, m, classify(system, m, scene)
 
 
-def first_order_options(scene) -> dict:
-    """The scene's first-order budget and method, as minimize() takes them."""
-    return {"first_order_iterations": scene.pma.first_order_iterations,
-            "first_order": scene.pma.first_order,
-            "first_order_stall": scene.pma.first_order_stall}
+def newton_options(scene, first_order_until=None, energy_floor=None) -> NewtonOptions:
+    """minimize()'s options from the scene's pma budgets and first-order method, L-BFGS first
+    until ``first_order_until`` (None: Newton from the start), stopped below ``energy_floor``
+    (None: never)."""
+    pma = scene.pma
+    return NewtonOptions(max_iterations=pma.max_iterations,
+                         first_order_iterations=pma.first_order_iterations,
+                         first_order=pma.first_order, first_order_stall=pma.first_order_stall,
+                         first_order_until=first_order_until, energy_floor=energy_floor)
+
+
+def increment_options(scene, energy_floor) -> NewtonOptions:
+    """newton_options of a compaction increment: L-BFGS first until the scene's
+    first_order_until (0: Newton from the start), stopped below ``energy_floor``."""
+    fou = scene.pma.first_order_until
+    return newton_options(scene, fou if fou > 0 else None, energy_floor)
 
 
 # Energy noise of a converged relaxation relative to E0 (round-off and the
@@ -293,9 +303,9 @@ def _relax_one(system, A, c, x_eq, keys0, step, scene, name, unit, sign, factor,
     A2, c2, x2 = geometry.deform(A, c, x_eq, strain_tensor(de), pr.shear_mode)
     pts, nrm = geometry.walls(A2, c2)
     system.set_walls(pts, nrm, c2)
-    r = system.relax(x2, scene.pma.tolerance, scene.pma.max_iterations, factor=factor,
-                     first_order_until=first_order_until, energy_floor=unjammed_floor(system),
-                     **first_order_options(scene))
+    r = system.relax(x2, scene.pma.tolerance,
+                     newton_options(scene, first_order_until, unjammed_floor(system)),
+                     factor=factor)
     xr = r.x.reshape(-1, 3)
     check_state(system, xr, f"step {step}, probe {name} {sign:+d}")
     cc = system.contacts(xr)
@@ -338,8 +348,7 @@ def probe_task(task: dict) -> dict:
         law = kernel.Law.from_scene(sc)
         pts, nrm = geometry.walls(task["A"], task["c"])
         system = System(task["radii"], law, pts, nrm, task["c"])
-        r0 = system.relax(x_eq, sc.pma.tolerance, sc.pma.max_iterations,
-                          **first_order_options(sc))
+        r0 = system.relax(x_eq, sc.pma.tolerance, newton_options(sc))
         keys0 = contact_keys(system.contacts(x_eq))
         cached = (ident, sc, system, r0.factor, keys0)
         _TASK_CACHE["point"] = cached

@@ -2,12 +2,18 @@
 
 Knows no physics: it takes callables.
 
-``minimize(fun, hess, x0, residual, tol, ...)``
+``minimize(fun, hess, x0, residual, tol, options=NewtonOptions(), *, split=None,
+hess_psd=None, factor=None, x_scale=None, max_step=None, callback=None)``
 
 * ``fun(x) -> (E, g)``: energy and gradient (flat arrays).
 * ``hess(x, dofs) -> scipy.sparse`` (nd, nd): the Hessian restricted to the
   boolean dof mask ``dofs`` with the other dofs held fixed.
 * ``residual(x, g) -> float``: the convergence measure; converged when <= tol.
+* ``options``: the tuning knobs named below (``block``, ``weak_shift``,
+  ``first_order_until`` ...), the fields of the frozen :class:`NewtonOptions`;
+  ``dataclasses.replace(options, knob=value)`` varies one.  The keyword
+  arguments are the problem's own data: the callables below, a factorisation to
+  start from, and its lengths (``x_scale``, ``max_step``).
 * ``split(x) -> (newton, weak)`` (optional): bool dof masks.  ``newton``
   dofs get the plain Newton step; ``weak`` dofs (rattlers in the caller's
   words: too few constraints for a nonsingular block) are solved with them
@@ -77,6 +83,10 @@ After ``max_failures`` failed Newton steps in a row, ``fallback_iterations``
 of L-BFGS run before Newton resumes.  The result reports ``converged``, the
 residual, the iterations (Newton steps plus one per L-BFGS burst), the
 L-BFGS evaluations (``fallback_iterations``), factorisations and backtracks.
+
+The loops' dot products are single-threaded ones of this module (see DOT_PRODUCTS);
+``set_dot_product`` swaps them for numpy's, for A/B measurements.  ``fire`` is an inertial
+minimiser (FIRE 2.0) with the same callables and result, its knobs in :class:`FireOptions`.
 """
 from __future__ import annotations
 
@@ -206,194 +216,53 @@ def _cap(p, max_step, block):
     return 1.0 if m <= max_step else max_step / m
 
 
-def minimize(fun, hess, x0, residual, tol: float, max_iterations: int = 500, split=None,
-             block: int = 3, max_step=None, weak_shift: float = 1e-3, factor: Factor | None = None, reuse: bool = True,
-             reuse_rate: float = 0.1, max_failures: int = 3, fallback_iterations: int = 200,
-             hess_psd=None, retry_true: int = 2, first_order_until=None,
-             first_order_iterations: int = 20000, x_scale=None, extrapolate: bool = True, max_extrapolation: float = 3.0,
-             max_crawl: int = 20, first_order: str = "lbfgs", lbfgs_memory: int = 10,
-             callback=None, energy_floor=None, first_order_stall: int = 0) -> MinimizeResult:
-    """Minimise fun from x0 until residual(x, g) <= tol (see the module docstring)."""
-    if first_order not in FIRST_ORDER:
-        raise ValueError(f"minimize: first_order {first_order!r} is not one of {list(FIRST_ORDER)}")
-    extra = {}
-    if first_order in NEEDS_HESSIAN:
-        extra["hess"] = hess_psd or hess
-    if first_order == "lbfgs" and first_order_stall:
-        extra["stall"] = first_order_stall
-    burst = functools.partial(FIRST_ORDER[first_order], memory=lbfgs_memory, block=block,
-                              energy_floor=energy_floor, **extra)
-    t0 = time.perf_counter()
+def _backtrack(fun, residual, x, E, r, p, slope, alpha, alpha_min, evaluations=None,
+               tiny=False):
+    """Backtracking (Armijo, c = 1e-4) from x (energy E, residual r) along the descent direction
+    p (slope g.p < 0), halving alpha while it is above alpha_min and within ``evaluations``
+    (None: no limit).  Where the energy cannot resolve the decrease (``tiny``: the predicted
+    one is below its round-off; or a rise within 1e-13 |E|) a point of lower residual is
+    taken.  ((alpha, x, E, g) of the accepted point, or None; the evaluations spent)."""
+    count = 0
+    while alpha > alpha_min and (evaluations is None or count < evaluations):
+        xn = x + alpha * p
+        En, gn = fun(xn)
+        count += 1
+        if np.isfinite(En):
+            if En <= E + 1e-4 * alpha * slope:
+                return (alpha, xn, En, gn), count
+            if tiny or En - E <= 1e-13 * abs(E):
+                if residual(xn, gn) < r:
+                    return (alpha, xn, En, gn), count
+        alpha *= 0.5
+    return None, count
+
+
+def _start(fun, residual, x0) -> MinimizeResult:
+    """The result of a call at its start, x0 evaluated (a copy); its message says so where the
+    energy is not finite there."""
     x = np.array(x0, dtype=float, copy=True)
     E, g = fun(x)
     res = MinimizeResult(x=x, energy=E, grad=g, residual=residual(x, g), converged=False,
                          evaluations=1)
     if not np.isfinite(E):
         res.message = "energy is not finite at the start"
-        return res
-    res.below_floor = energy_floor is not None and E < energy_floor
-    if first_order_until is not None and res.residual > max(first_order_until, tol) \
-            and not res.below_floor:
-        # far from the minimum (rearrangements after a load increment): cheap
-        # L-BFGS iterations first, Newton for the quadratic end game
-        burst(fun, residual, res, tol, first_order_iterations, x_ref=x,
-                  stop=max(first_order_until, tol), x_scale=x_scale)
-        x, E, g = res.x, res.energy, res.grad
-    budget = first_order_iterations - res.fallback_iterations  # L-BFGS evaluations left
-    failures = 0
-    mu = 0.0
-    keep = factor            # a factorisation that may be reused
-    level = 0                # 0: the Hessian was positive definite last time
-    short = 0                # consecutive damped steps
-    after_budget = []        # residuals of the Newton steps after the L-BFGS budget ran out
-    since_true = 0
-    while res.residual > tol and res.iterations < max_iterations and not res.below_floor:
-        res.iterations += 1
-        if split is None:
-            newton, weak = np.ones(len(x), dtype=bool), np.zeros(len(x), dtype=bool)
-        else:
-            newton, weak = split(x)
-        solve = newton | weak
-        p = np.zeros_like(x)
-        if solve.any():
-            if keep is not None and reuse and keep.matches(solve):
-                fac = keep
-            else:
-                fac = None
-                try_true = hess_psd is None or level == 0 or since_true >= retry_true
-                if try_true:
-                    H = hess(x, solve)
-                    extra = block_shifts(H, weak[solve], block, weak_shift) if weak.any() else None
-                    since_true = 0
-                    if hess_psd is None:
-                        scale = float(np.mean(np.abs(H.diagonal()))) or 1.0
-                        fac = factorize(H, solve, scale, shift0=mu, extra=extra)
-                        res.factorizations += fac.tries
-                    else:
-                        f = Factor(H, solve, 0.0, extra, need_indefinite=False)
-                        f.mu, f.kind = 0.0, "hessian"
-                        res.factorizations += 1
-                        if f.positive_definite:
-                            fac = f
-                            level = 0
-                        else:
-                            level = max(level, 1)
-                else:
-                    since_true += 1
-                if fac is None:
-                    # indefinite Hessian: the caller's positive semi-definite
-                    # approximation (Gauss-Newton), shifted only if singular
-                    H = hess_psd(x, solve)
-                    extra = block_shifts(H, weak[solve], block, weak_shift) if weak.any() else None
-                    scale = float(np.mean(np.abs(H.diagonal()))) or 1.0
-                    fac = factorize(H, solve, scale, shift0=mu, extra=extra)
-                    fac.kind = "psd"
-                    res.factorizations += fac.tries
-                    res.psd_steps += 1
-                res.max_shift = max(res.max_shift, fac.mu)
-            p[solve] = -fac.solve(g[solve])
-        else:
-            fac = None
-        slope = _dot(g, p)
-        accepted = False
-        # no descent direction (an indefinite reused factor, round-off): a failure
-        if np.isfinite(slope) and slope < 0:
-            alpha = _cap(p, max_step, block)
-            tiny = abs(slope) <= 1e-11 * max(abs(E), 1e-300)
-            while alpha > 1e-12:
-                xn = x + alpha * p
-                En, gn = fun(xn)
-                res.evaluations += 1
-                if np.isfinite(En):
-                    if En <= E + 1e-4 * alpha * slope:
-                        accepted = True
-                        break
-                    if tiny or En - E <= 1e-13 * abs(E):
-                        rn = residual(xn, gn)
-                        if rn < res.residual:
-                            accepted = True
-                            break
-                alpha *= 0.5
-                res.backtracks += 1
-        if not accepted:
-            # refactor; the Gauss-Newton matrix next, or a larger shift
-            keep = None
-            if hess_psd is not None and (level == 0 or getattr(fac, "kind", "") == "hessian"):
-                level, since_true = 1, 0
-            else:
-                mu = max(mu * 10.0, 1e-6)
-            failures += 1
-            if failures >= max_failures:
-                burst(fun, residual, res, tol, fallback_iterations, x_ref=x,
-                          stop=first_order_until, x_scale=x_scale)
-                x, E, g = res.x, res.energy, res.grad
-                failures = 0
-            continue
-        failures = 0
-        r_old = res.residual
-        if extrapolate and alpha == 1.0:
-            # The minimum along p lies beyond the Newton point (degenerate minima:
-            # contacts that should open, E ~ overlap^2.5, Newton only reaches 1/3):
-            # one secant step on the directional derivative, kept if lower.
-            s1 = _dot(gn, p)
-            if s1 < 0 and np.isfinite(s1):
-                a2 = min(slope / (slope - s1), max_extrapolation)
-                if a2 > 1.05:
-                    x2 = x + a2 * p
-                    E2, g2 = fun(x2)
-                    res.evaluations += 1
-                    if np.isfinite(E2) and E2 < En:
-                        xn, En, gn, alpha = x2, E2, g2, a2
-                        res.extrapolations += 1
-        x, E, g = xn, En, gn
-        res.x, res.energy, res.grad = x, E, g
-        res.residual = residual(x, g)
-        res.newton_iterations += 1
-        if energy_floor is not None and E < energy_floor:
-            res.below_floor = True
-        res.history.append((res.iterations, E, res.residual, alpha,
-                            getattr(fac, "mu", 0.0), getattr(fac, "kind", "")))
-        if alpha >= 1.0:
-            mu = mu / 10.0 if mu > 1e-8 else 0.0
-        # keep the factor while it converges fast; otherwise refactor next time
-        if fac is not None and reuse and alpha >= 1.0 and res.residual < reuse_rate * r_old:
-            keep = fac
-        else:
-            keep = None
-        # damped Newton crawling (contacts closing along the step, the jamming
-        # transition): back to cheap L-BFGS iterations for two decades of residual
-        short = short + 1 if alpha < 0.25 else 0
-        if first_order_until is not None and budget <= 0 and short >= max_crawl:
-            # the L-BFGS budget is spent and Newton makes no headway (the jamming
-            # transition): more iterations here only cost time
-            res.message = (f"not converged: damped Newton crawled {short} steps in a row "
-                           f"(alpha < 1/4) after the L-BFGS budget was spent")
-            break
-        if first_order_until is not None and budget <= 0:
-            after_budget.append(res.residual)
-            if (len(after_budget) > max_crawl
-                    and res.residual > 0.1 * after_budget[-1 - max_crawl]):
-                # full steps now and then, but no progress either
-                res.message = (f"not converged: {max_crawl} Newton steps after the L-BFGS budget "
-                               f"was spent lowered the residual less than tenfold")
-                break
-        if first_order_until is not None and short >= 3 and res.residual > tol and budget > 0:
-            short = 0
-            used = res.fallback_iterations
-            burst(fun, residual, res, tol, budget, x_ref=x,
-                      stop=max(tol, 1e-2 * res.residual), x_scale=x_scale)
-            budget -= res.fallback_iterations - used
-            x, E, g = res.x, res.energy, res.grad
-            keep = None
-        if callback is not None:
-            callback(res)
+    return res
+
+
+def _finish(res: MinimizeResult, tol, t0, unconverged: str) -> MinimizeResult:
+    """The end of a call: converged by the residual, the message where none is set yet
+    (``unconverged`` for a call that ran out of iterations), the seconds since t0."""
     res.converged = bool(res.residual <= tol)
-    res.factor = keep if keep is not None else None
     if not res.message:
         res.message = ("converged" if res.converged else "energy below the floor"
-                       if res.below_floor else f"not converged after {res.iterations} iterations")
+                       if res.below_floor else unconverged)
     res.seconds = time.perf_counter() - t0
     return res
+
+
+# --------------------------------------------------------------------------
+# First-order bursts: in place on a MinimizeResult, at most ``iterations`` evaluations
 
 
 def _scipy_lbfgsb_burst(fun, residual, res: MinimizeResult, tol, iterations, x_ref, stop=None,
@@ -459,12 +328,7 @@ def _lbfgs_burst(fun, residual, res: MinimizeResult, tol, iterations, x_ref, sto
     scale = float(x_scale) if x_scale else (float(np.max(np.abs(x_ref))) or 1.0)
     x, E, g = res.x.copy(), res.energy, res.grad.copy()
     r = res.residual
-    n = len(x)
-    S = np.zeros((memory, n))        # ring buffers of the correction pairs
-    Y = np.zeros((memory, n))
-    rho = np.zeros(memory)
-    pairs = 0                        # pairs stored (<= memory); the newest at (head - 1) % memory
-    head = 0
+    pairs = _Pairs(memory, len(x))
     count = 0
     floor = -np.inf if energy_floor is None else energy_floor
     mark_count, mark_r = 0, r       # the stall test's reference point
@@ -473,46 +337,17 @@ def _lbfgs_burst(fun, residual, res: MinimizeResult, tol, iterations, x_ref, sto
             if r > 0.1 * mark_r:
                 break
             mark_count, mark_r = count, r
-        slope = np.nan
-        if pairs:
-            order = (head - 1 - np.arange(pairs)) % memory    # newest first
-            d = _two_loop(g, S, Y, rho, order, block)
-            slope = _dot(g, d)
-        if not (np.isfinite(slope) and slope < 0):
-            # no curvature pairs yet, or no descent from them: steepest descent, 1e-3 x_scale
-            pairs = 0
-            d = -g * (1e-3 * scale / (float(np.max(np.abs(g))) or 1.0))
-            slope = _dot(g, d)
-        alpha = _cap(d, 0.25 * scale, block)
-        accepted = False
-        while alpha > 1e-10 and count < iterations:
-            xn = x + alpha * d
-            En, gn = fun(xn)
-            count += 1
-            if np.isfinite(En):
-                if En <= E + 1e-4 * alpha * slope:
-                    accepted = True
-                    break
-                if En - E <= 1e-13 * abs(E):
-                    rn = residual(xn, gn)
-                    if rn < r:
-                        accepted = True
-                        break
-            alpha *= 0.5
-        if not accepted:
-            if not pairs:
+        d, slope = pairs.descent(g, block, scale)
+        step, used = _backtrack(fun, residual, x, E, r, d, slope, _cap(d, 0.25 * scale, block),
+                                1e-10, iterations - count)
+        count += used
+        if step is None:
+            if not pairs.count:
                 break
-            pairs = 0          # a stale curvature model: restart from steepest descent
+            pairs.count = 0          # a stale curvature model: restart from steepest descent
             continue
-        s_new = xn - x
-        y_new = gn - g
-        sy = _dot(s_new, y_new)
-        if sy > 1e-12 * float(np.sqrt(_dot(s_new, s_new) * _dot(y_new, y_new))):
-            S[head] = s_new
-            Y[head] = y_new
-            rho[head] = 1.0 / sy
-            head = (head + 1) % memory
-            pairs = min(pairs + 1, memory)
+        _, xn, En, gn = step
+        pairs.add(xn - x, gn - g)
         x, E, g = xn, En, gn
         r = residual(x, g)
     res.x, res.energy, res.grad, res.residual = x, E, g, r
@@ -520,6 +355,43 @@ def _lbfgs_burst(fun, residual, res: MinimizeResult, tol, iterations, x_ref, sto
     res.evaluations += count
     res.fallback_iterations += count
     res.iterations += 1
+
+
+class _Pairs:
+    """L-BFGS correction pairs (s, y, 1/s.y) in ring buffers of ``memory``: ``count`` in use,
+    the newest at (head - 1) % memory."""
+
+    def __init__(self, memory: int, n: int):
+        self.memory = memory
+        self.S = np.zeros((memory, n))
+        self.Y = np.zeros((memory, n))
+        self.rho = np.zeros(memory)
+        self.count = 0
+        self.head = 0
+
+    def descent(self, g, block, scale):
+        """(d, g.d): the two-loop direction, or where there are no pairs or they give no descent
+        steepest descent with a largest component of 1e-3 scale (the pairs are then dropped)."""
+        slope = np.nan
+        if self.count:
+            order = (self.head - 1 - np.arange(self.count)) % self.memory    # newest first
+            d = _two_loop(g, self.S, self.Y, self.rho, order, block)
+            slope = _dot(g, d)
+        if not (np.isfinite(slope) and slope < 0):
+            self.count = 0
+            d = -g * (1e-3 * scale / (float(np.max(np.abs(g))) or 1.0))
+            slope = _dot(g, d)
+        return d, slope
+
+    def add(self, s, y):
+        """Store the pair unless its curvature s.y is not positive beyond round-off."""
+        sy = _dot(s, y)
+        if sy > 1e-12 * float(np.sqrt(_dot(s, s) * _dot(y, y))):
+            self.S[self.head] = s
+            self.Y[self.head] = y
+            self.rho[self.head] = 1.0 / sy
+            self.head = (self.head + 1) % self.memory
+            self.count = min(self.count + 1, self.memory)
 
 
 def _two_loop_py(g, S, Y, rho, order, block):
@@ -601,6 +473,11 @@ def _dot_einsum(a, b) -> float:
     return float(np.einsum("i,i->", a, b))
 
 
+def _dot_blas(a, b) -> float:
+    """a . b by numpy's ``a @ b`` (its threaded BLAS)."""
+    return float(a @ b)
+
+
 # Why not ``a @ b``: numpy hands a dot product of this size (22,000 dofs at the paper scale) to
 # its threaded OpenBLAS, whose threads wait for a core that the rest of the machine keeps busy:
 # 9.7 ms a dot product on this 2-core machine at load 4-5 against 8 us with one thread, so the
@@ -614,10 +491,30 @@ try:   # compiled where numba is installed (a pinned dependency): a tenth of the
     import numba as _numba
     # fastmath: the reductions vectorise (without it the fused loops are slower than np.dot)
     _two_loop = _numba.njit(cache=True, nogil=True, fastmath=True)(_two_loop_fused)
-    _dot = _numba.njit(cache=True, nogil=True, fastmath=True)(_dot_loop)
+    _dot_own = _numba.njit(cache=True, nogil=True, fastmath=True)(_dot_loop)
 except ImportError:  # pragma: no cover
     _two_loop = _two_loop_py
-    _dot = _dot_einsum
+    _dot_own = _dot_einsum
+
+# The dot products set_dot_product chooses from: 'own' (the default: the compiled loop, numpy's
+# einsum without numba), 'einsum' (numpy's einsum loop, no BLAS), 'blas' (numpy's a @ b).
+DOT_PRODUCTS = {"own": _dot_own, "einsum": _dot_einsum, "blas": _dot_blas}
+_dot = _dot_own
+_dot_kind = "own"
+
+
+def set_dot_product(kind: str) -> str:
+    """Make ``kind`` (a key of DOT_PRODUCTS) the dot product of the minimisers' loops, for
+    every later call in this process; returns the kind it replaces, to restore it with.  For
+    A/B measurements of the summation order and of BLAS's threads (``benchmarks/
+    bench_jamming_steps.py --dot-check``): another kind sums in another order, so the
+    round-off and, at rearrangements, the path differ from the records'."""
+    global _dot, _dot_kind
+    if kind not in DOT_PRODUCTS:
+        raise ValueError(f"set_dot_product: {kind!r} is not one of {list(DOT_PRODUCTS)}")
+    previous = _dot_kind
+    _dot, _dot_kind = DOT_PRODUCTS[kind], kind
+    return previous
 
 
 def _fire_burst(fun, residual, res: MinimizeResult, tol, iterations, x_ref, stop=None,
@@ -626,8 +523,9 @@ def _fire_burst(fun, residual, res: MinimizeResult, tol, iterations, x_ref, stop
     stop = tol if stop is None else stop
     scale = float(x_scale) if x_scale else (float(np.max(np.abs(x_ref))) or 1.0)
     # the budget counts evaluations, and fire's first one is of the start
-    r = fire(fun, res.x, residual, stop, max_iterations=max(iterations - 1, 0), hess=hess, block=block,
-             max_step=0.25 * scale, energy_floor=energy_floor)
+    options = FireOptions(max_iterations=max(iterations - 1, 0), block=block,
+                          energy_floor=energy_floor)
+    r = fire(fun, res.x, residual, stop, options, hess=hess, max_step=0.25 * scale)
     res.x, res.energy, res.grad, res.residual = r.x, r.energy, r.grad, r.residual
     res.below_floor = r.below_floor
     res.evaluations += r.evaluations
@@ -635,14 +533,337 @@ def _fire_burst(fun, residual, res: MinimizeResult, tol, iterations, x_ref, stop
     res.iterations += 1
 
 
-# The first-order methods minimize(first_order=...) takes; those in NEEDS_HESSIAN get the
+# The first-order methods of NewtonOptions.first_order; those in NEEDS_HESSIAN get the
 # positive semi-definite Hessian (hess_psd, else hess) as ``hess``.
 FIRST_ORDER = {"lbfgs": _lbfgs_burst, "scipy-lbfgsb": _scipy_lbfgsb_burst, "fire": _fire_burst}
 NEEDS_HESSIAN = ("fire",)
 
 
 # --------------------------------------------------------------------------
+# Damped Newton
+
+@dataclass(frozen=True)
+class NewtonOptions:
+    """The tuning of :func:`minimize` (the module docstring tells what each knob does);
+    ``dataclasses.replace(options, knob=value)`` varies one."""
+
+    max_iterations: int = 500          # Newton iterations, an L-BFGS burst counting one
+    block: int = 3                     # dofs per block (a particle's): weak shifts, step caps
+    weak_shift: float = 1e-3           # the weak blocks' shift, relative to their lambda_max
+    reuse: bool = True                 # modified Newton: keep a factor that converges fast ...
+    reuse_rate: float = 0.1            # ... lowering the residual by this much a full step
+    max_failures: int = 3              # failed Newton steps in a row before a burst ...
+    fallback_iterations: int = 200     # ... of this many first-order evaluations
+    retry_true: int = 2                # hess_psd iterations before the Hessian is tried again
+    first_order_until: float | None = None   # L-BFGS first, to this residual (None: Newton only)
+    first_order_iterations: int = 20000      # L-BFGS evaluations of the first and crawl phases
+    first_order: str = "lbfgs"         # the first-order method, a key of FIRST_ORDER
+    lbfgs_memory: int = 10             # correction pairs of L-BFGS and L-BFGS-B
+    first_order_stall: int = 0         # evaluations without a tenfold drop ending L-BFGS (0: off)
+    extrapolate: bool = True           # the secant step past a full Newton step ...
+    max_extrapolation: float = 3.0     # ... to at most this alpha
+    max_crawl: int = 20                # the crawl and stall stops once the budget is spent
+    energy_floor: float | None = None  # stop below this energy (None: never)
+
+    def __post_init__(self):
+        if self.first_order not in FIRST_ORDER:
+            raise ValueError(f"NewtonOptions: first_order {self.first_order!r} is not one of "
+                             f"{list(FIRST_ORDER)}")
+        for name in ("max_iterations", "max_failures", "fallback_iterations", "retry_true",
+                     "first_order_iterations", "first_order_stall", "max_crawl"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"NewtonOptions: {name} = {getattr(self, name)!r} is negative")
+        for name in ("block", "lbfgs_memory"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"NewtonOptions: {name} = {getattr(self, name)!r}, "
+                                 f"at least 1 is needed")
+        if self.first_order_until is not None and not self.first_order_until >= 0:
+            raise ValueError(f"NewtonOptions: first_order_until = {self.first_order_until!r}: "
+                             f"a residual (>= 0) or None")
+
+
+def minimize(fun, hess, x0, residual, tol: float, options: NewtonOptions = NewtonOptions(), *,
+             split=None, hess_psd=None, factor: Factor | None = None, x_scale=None,
+             max_step=None, callback=None) -> MinimizeResult:
+    """Minimise fun from x0 until residual(x, g) <= tol (see the module docstring).
+
+    ``factor``: a factorisation to start from (modified Newton, e.g. the equilibrium Hessian's
+    for a probe relaxation).  ``x_scale``: the length that scales the L-BFGS steps (default
+    the largest |x| at a burst's start).  ``max_step``: the longest displacement of a block in
+    a Newton step (None: no cap).  ``callback(result)`` after every Newton step taken.
+    """
+    return _Newton(fun, hess, residual, tol, options, split=split, hess_psd=hess_psd,
+                   x_scale=x_scale, max_step=max_step, callback=callback).run(x0, factor)
+
+
+def _first_order_burst(options: NewtonOptions, hess, hess_psd):
+    """options.first_order's burst with the options' settings bound: ``burst(fun, residual,
+    res, tol, iterations, x_ref, stop, x_scale)``."""
+    extra = {}
+    if options.first_order in NEEDS_HESSIAN:
+        extra["hess"] = hess_psd or hess
+    if options.first_order == "lbfgs" and options.first_order_stall:
+        extra["stall"] = options.first_order_stall
+    return functools.partial(FIRST_ORDER[options.first_order], memory=options.lbfgs_memory,
+                             block=options.block, energy_floor=options.energy_floor, **extra)
+
+
+class _Newton:
+    """One minimize() call: the problem, its options and what the iterations carry over."""
+
+    def __init__(self, fun, hess, residual, tol, options: NewtonOptions, *, split, hess_psd,
+                 x_scale, max_step, callback):
+        self.fun, self.hess, self.residual, self.tol, self.o = fun, hess, residual, tol, options
+        self.split, self.hess_psd = split, hess_psd
+        self.x_scale, self.max_step, self.callback = x_scale, max_step, callback
+        self.burst = _first_order_burst(options, hess, hess_psd)
+        self.res: MinimizeResult | None = None
+        self.keep = None          # a factorisation that may be reused
+        self.mu = 0.0             # the Levenberg shift, relative to the mean |diagonal|
+        self.level = 0            # 0: the Hessian was positive definite last time
+        self.since_true = 0       # hess_psd factorisations since the Hessian was last tried
+        self.failures = 0         # failed steps in a row
+        self.short = 0            # consecutive damped steps
+        self.budget = 0           # L-BFGS evaluations left
+        self.after_budget = []    # residuals of the Newton steps after the L-BFGS budget ran out
+
+    def run(self, x0, factor) -> MinimizeResult:
+        o, tol = self.o, self.tol
+        t0 = time.perf_counter()
+        res = self.res = _start(self.fun, self.residual, x0)
+        if res.message:
+            return res
+        res.below_floor = o.energy_floor is not None and res.energy < o.energy_floor
+        if o.first_order_until is not None and res.residual > max(o.first_order_until, tol) \
+                and not res.below_floor:
+            # far from the minimum (rearrangements after a load increment): cheap
+            # L-BFGS iterations first, Newton for the quadratic end game
+            self.first_order(o.first_order_iterations, max(o.first_order_until, tol))
+        self.budget = o.first_order_iterations - res.fallback_iterations
+        self.keep = factor
+        while res.residual > tol and res.iterations < o.max_iterations and not res.below_floor:
+            message = self.iteration()
+            if message:
+                res.message = message
+                break
+        res.factor = self.keep
+        return _finish(res, tol, t0, f"not converged after {res.iterations} iterations")
+
+    def first_order(self, iterations, stop):
+        """A first-order burst from res.x, in place on res."""
+        self.burst(self.fun, self.residual, self.res, self.tol, iterations, x_ref=self.res.x,
+                   stop=stop, x_scale=self.x_scale)
+
+    def iteration(self) -> str:
+        """One Newton iteration: '' to go on, else why the call ends."""
+        res = self.res
+        res.iterations += 1
+        p, fac = self.direction()
+        step = self.line_search(p)
+        if step is None:
+            self.failed(fac)
+            return ""
+        self.failures = 0
+        alpha, xn, En, gn, slope = step
+        if self.o.extrapolate and alpha == 1.0:
+            alpha, xn, En, gn = self.extrapolated(p, slope, alpha, xn, En, gn)
+        self.take(xn, En, gn, alpha, fac)
+        # damped Newton crawling (contacts closing along the step, the jamming
+        # transition): back to cheap L-BFGS iterations for two decades of residual
+        self.short = self.short + 1 if alpha < 0.25 else 0
+        message = self.spent_budget_stop()
+        if message:
+            return message
+        if self.o.first_order_until is not None and self.short >= 3 and res.residual > self.tol \
+                and self.budget > 0:
+            self.short = 0
+            used = res.fallback_iterations
+            self.first_order(self.budget, max(self.tol, 1e-2 * res.residual))
+            self.budget -= res.fallback_iterations - used
+            self.keep = None
+        if self.callback is not None:
+            self.callback(res)
+        return ""
+
+    def direction(self):
+        """(p, factor): the Newton direction, zero on the held dofs, and the factor it was
+        solved with (None where no dof is solved)."""
+        x = self.res.x
+        if self.split is None:
+            newton, weak = np.ones(len(x), dtype=bool), np.zeros(len(x), dtype=bool)
+        else:
+            newton, weak = self.split(x)
+        solve = newton | weak
+        p = np.zeros_like(x)
+        if not solve.any():
+            return p, None
+        fac = self.factor(solve, weak)
+        p[solve] = -fac.solve(self.res.grad[solve])
+        return p, fac
+
+    def factor(self, solve, weak) -> Factor:
+        """The kept factor where it covers these dofs; else the Hessian's, or, where that is
+        indefinite (or was, for retry_true iterations since), hess_psd's."""
+        if self.keep is not None and self.o.reuse and self.keep.matches(solve):
+            return self.keep
+        fac = None
+        if self.hess_psd is None or self.level == 0 or self.since_true >= self.o.retry_true:
+            fac = self.hessian_factor(solve, weak)
+        else:
+            self.since_true += 1
+        if fac is None:
+            # indefinite Hessian: the caller's positive semi-definite
+            # approximation (Gauss-Newton), shifted only if singular
+            fac = self.shifted_factor(self.hess_psd(self.res.x, solve), solve, weak)
+            fac.kind = "psd"
+            self.res.psd_steps += 1
+        self.res.max_shift = max(self.res.max_shift, fac.mu)
+        return fac
+
+    def hessian_factor(self, solve, weak) -> Factor | None:
+        """The Hessian's factor: without hess_psd shifted until positive definite; with it
+        unshifted, None where it is not positive definite."""
+        H = self.hess(self.res.x, solve)
+        self.since_true = 0
+        if self.hess_psd is None:
+            return self.shifted_factor(H, solve, weak)
+        f = Factor(H, solve, 0.0, self.weak_shifts(H, solve, weak), need_indefinite=False)
+        f.mu, f.kind = 0.0, "hessian"
+        self.res.factorizations += 1
+        if not f.positive_definite:
+            self.level = max(self.level, 1)
+            return None
+        self.level = 0
+        return f
+
+    def shifted_factor(self, H, solve, weak) -> Factor:
+        """factorize's factor of H with the weak blocks' shifts, mu from the current one."""
+        extra = self.weak_shifts(H, solve, weak)
+        scale = float(np.mean(np.abs(H.diagonal()))) or 1.0
+        fac = factorize(H, solve, scale, shift0=self.mu, extra=extra)
+        self.res.factorizations += fac.tries
+        return fac
+
+    def weak_shifts(self, H, solve, weak):
+        """block_shifts of the weak dofs among the solved ones (None without weak dofs)."""
+        if not weak.any():
+            return None
+        return block_shifts(H, weak[solve], self.o.block, self.o.weak_shift)
+
+    def line_search(self, p):
+        """(alpha, x, E, g, slope) of the step along p, the first trial capped to max_step per
+        block; None where p is no descent direction (an indefinite reused factor, round-off)
+        or no trial is accepted."""
+        res = self.res
+        slope = _dot(res.grad, p)
+        if not (np.isfinite(slope) and slope < 0):
+            return None
+        tiny = abs(slope) <= 1e-11 * max(abs(res.energy), 1e-300)
+        step, evaluations = _backtrack(self.fun, self.residual, res.x, res.energy, res.residual,
+                                       p, slope, _cap(p, self.max_step, self.o.block), 1e-12,
+                                       tiny=tiny)
+        res.evaluations += evaluations
+        res.backtracks += evaluations - (step is not None)
+        return None if step is None else (*step, slope)
+
+    def failed(self, fac):
+        """No step: refactorise next time, the Gauss-Newton matrix next or a larger shift;
+        after max_failures in a row, a first-order burst."""
+        self.keep = None
+        if self.hess_psd is not None and (self.level == 0
+                                          or getattr(fac, "kind", "") == "hessian"):
+            self.level, self.since_true = 1, 0
+        else:
+            self.mu = max(self.mu * 10.0, 1e-6)
+        self.failures += 1
+        if self.failures >= self.o.max_failures:
+            self.first_order(self.o.fallback_iterations, self.o.first_order_until)
+            self.failures = 0
+
+    def extrapolated(self, p, slope, alpha, xn, En, gn):
+        """After a full step whose end still slopes down the minimum along p lies beyond the
+        Newton point (degenerate minima: contacts that should open, E ~ overlap^2.5, Newton only
+        reaches 1/3): one secant step on the directional derivative, kept if lower.
+        (alpha, x, E, g) of the point kept."""
+        s1 = _dot(gn, p)
+        if s1 < 0 and np.isfinite(s1):
+            a2 = min(slope / (slope - s1), self.o.max_extrapolation)
+            if a2 > 1.05:
+                x2 = self.res.x + a2 * p
+                E2, g2 = self.fun(x2)
+                self.res.evaluations += 1
+                if np.isfinite(E2) and E2 < En:
+                    self.res.extrapolations += 1
+                    return a2, x2, E2, g2
+        return alpha, xn, En, gn
+
+    def take(self, x, E, g, alpha, fac):
+        """Move to the step's point; keep its factor while it converges fast, otherwise
+        refactorise next time."""
+        res, o = self.res, self.o
+        r_old = res.residual
+        res.x, res.energy, res.grad = x, E, g
+        res.residual = self.residual(x, g)
+        res.newton_iterations += 1
+        if o.energy_floor is not None and E < o.energy_floor:
+            res.below_floor = True
+        res.history.append((res.iterations, E, res.residual, alpha,
+                            getattr(fac, "mu", 0.0), getattr(fac, "kind", "")))
+        if alpha >= 1.0:
+            self.mu = self.mu / 10.0 if self.mu > 1e-8 else 0.0
+        if fac is not None and o.reuse and alpha >= 1.0 and res.residual < o.reuse_rate * r_old:
+            self.keep = fac
+        else:
+            self.keep = None
+
+    def spent_budget_stop(self) -> str:
+        """Once the L-BFGS budget is spent, Newton steps that crawl (max_crawl in a row with
+        alpha < 1/4) or make no headway (max_crawl lowering the residual less than tenfold)
+        only cost time (the jamming transition): why the call ends, or ''."""
+        o, res = self.o, self.res
+        if o.first_order_until is None or self.budget > 0:
+            return ""
+        if self.short >= o.max_crawl:
+            return (f"not converged: damped Newton crawled {self.short} steps in a row "
+                    f"(alpha < 1/4) after the L-BFGS budget was spent")
+        self.after_budget.append(res.residual)
+        if len(self.after_budget) > o.max_crawl \
+                and res.residual > 0.1 * self.after_budget[-1 - o.max_crawl]:
+            return (f"not converged: {o.max_crawl} Newton steps after the L-BFGS budget "
+                    f"was spent lowered the residual less than tenfold")
+        return ""
+
+
+# --------------------------------------------------------------------------
 # FIRE: an inertial minimiser
+
+@dataclass(frozen=True)
+class FireOptions:
+    """The tuning of :func:`fire` (its docstring tells what each knob does);
+    ``dataclasses.replace(options, knob=value)`` varies one."""
+
+    max_iterations: int = 20000
+    block: int = 3                     # dofs per block, for the step cap
+    energy_floor: float | None = None  # stop below this energy (None: never)
+    dt_start: float = 0.1
+    n_delay: int = 5
+    f_inc: float = 1.1
+    f_dec: float = 0.5
+    alpha_start: float = 0.1
+    f_alpha: float = 0.99
+    dt_min: float = 0.02
+    curvature_every: int = 2000        # iterations between estimates of dt_max (0: never)
+
+    def __post_init__(self):
+        for name in ("max_iterations", "n_delay", "curvature_every"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"FireOptions: {name} = {getattr(self, name)!r} is negative")
+        if self.block < 1:
+            raise ValueError(f"FireOptions: block = {self.block!r}, at least 1 is needed")
+        if not (0.0 < self.f_dec <= 1.0 <= self.f_inc and 0.0 < self.f_alpha <= 1.0):
+            raise ValueError(f"FireOptions: f_dec = {self.f_dec!r}, f_alpha = {self.f_alpha!r} "
+                             f"must lie in (0, 1] and f_inc = {self.f_inc!r} at or above 1")
+
 
 def gershgorin_bound(H) -> float:
     """An upper bound of the largest eigenvalue of the symmetric matrix H: max_i sum_j |H_ij|."""
@@ -652,11 +873,8 @@ def gershgorin_bound(H) -> float:
     return float(np.max(np.asarray(abs(H).sum(axis=1)).ravel(), initial=0.0))
 
 
-def fire(fun, x0, residual, tol: float, max_iterations: int = 20000, hess=None,
-         dt_max: float | None = None, block: int = 3, max_step=None, energy_floor=None,
-         dt_start: float = 0.1, n_delay: int = 5, f_inc: float = 1.1, f_dec: float = 0.5,
-         alpha_start: float = 0.1, f_alpha: float = 0.99, dt_min: float = 0.02,
-         curvature_every: int = 2000, callback=None) -> MinimizeResult:
+def fire(fun, x0, residual, tol: float, options: FireOptions = FireOptions(), *, hess=None,
+         dt_max: float | None = None, max_step=None, callback=None) -> MinimizeResult:
     """FIRE (Bitzek, Koskinen, Gaehler, Moseler and Gumbsch, PRL 97, 170201, 2006), in the
     form of FIRE 2.0 (Guenole et al., Comput. Mater. Sci. 175, 109584, 2020): damped
     dynamics of unit masses in the force field -grad E, with the velocity mixed towards the
@@ -664,14 +882,16 @@ def fire(fun, x0, residual, tol: float, max_iterations: int = 20000, hess=None,
     power F.v > 0, up to dt_max) while it goes downhill; where the power turns negative
     the last half step is taken back, the velocity is zeroed, dt shrinks (x f_dec, not
     below dt_min dt_max) and alpha is reset.  Semi-implicit Euler steps, each displacement
-    capped to ``max_step`` per block.
+    capped to ``max_step`` per block.  The knobs (f_inc, n_delay ...) are the fields of
+    :class:`FireOptions`.
 
     Knows no physics: the same callables and result as :func:`minimize` (``fun(x) -> (E, g)``,
     ``residual(x, g)``, converged when <= tol).  ``dt_max`` (units of sqrt(x^2/E)): the
     largest time step; default 1/sqrt(lambda) with lambda the Gershgorin bound of
     ``hess(x, all dofs)``'s largest eigenvalue (half the stability limit of the
     integrator), re-estimated every ``curvature_every`` iterations; one of the two is
-    needed.  ``dt_start``: the first step as a fraction of dt_max.
+    needed.  ``dt_start``: the first step as a fraction of dt_max.  ``callback(result)``
+    after every step.
 
     ``energy_floor``: stop as soon as the energy is below it (``below_floor`` set,
     converged False, message 'energy below the floor'): for a sum of contact energies,
@@ -680,84 +900,105 @@ def fire(fun, x0, residual, tol: float, max_iterations: int = 20000, hess=None,
     Iterations = evaluations (one per step).  FIRE's energy is not monotone (the
     kinetic energy is not counted); the result is the last state.
     """
-    t0 = time.perf_counter()
-    x = np.array(x0, dtype=float, copy=True)
-    E, g = fun(x)
-    res = MinimizeResult(x=x, energy=E, grad=g, residual=residual(x, g), converged=False,
-                         evaluations=1)
-    res.below_floor = False
-    if not np.isfinite(E):
-        res.message = "energy is not finite at the start"
-        return res
-    all_dofs = np.ones(len(x), dtype=bool)
+    return _Fire(fun, residual, tol, options, hess=hess, dt_max=dt_max, max_step=max_step,
+                 callback=callback).run(x0)
 
-    def step_limit(x):
-        if hess is None:
+
+class _Fire:
+    """One fire() call: the problem, its options and the dynamics' state."""
+
+    def __init__(self, fun, residual, tol, options: FireOptions, *, hess, dt_max, max_step,
+                 callback):
+        self.fun, self.residual, self.tol, self.o = fun, residual, tol, options
+        self.hess, self.max_step, self.callback = hess, max_step, callback
+        self.fixed_dt = dt_max is not None
+        self.dtm = dt_max         # the largest time step
+        self.dt = 0.0
+        self.alpha = options.alpha_start
+        self.v = None             # the velocities
+        self.positive = 0         # steps in a row with positive power
+
+    def step_limit(self, x):
+        """1/sqrt of the Gershgorin bound of hess(x)'s largest eigenvalue (None without
+        curvature)."""
+        if self.hess is None:
             raise ValueError("fire: give dt_max or hess")
-        lam = gershgorin_bound(hess(x, all_dofs))
+        lam = gershgorin_bound(self.hess(x, np.ones(len(x), dtype=bool)))
         return 1.0 / np.sqrt(lam) if lam > 0 else None
 
-    fixed_dt = dt_max is not None
-    dtm = dt_max if fixed_dt else step_limit(x)
-    if energy_floor is not None and E < energy_floor:
-        res.below_floor = True
-    if dtm is None:           # no curvature anywhere: nothing is in contact
-        res.converged = res.residual <= tol
-        res.message = "converged" if res.converged else "no curvature: nothing to relax"
-        res.seconds = time.perf_counter() - t0
-        return res
-    dt = dt_start * dtm
-    alpha = alpha_start
-    v = np.zeros_like(x)
-    positive = 0
-    it = 0
-    r = res.residual
-    while r > tol and it < max_iterations and not res.below_floor:
-        it += 1
+    def run(self, x0) -> MinimizeResult:
+        o, tol = self.o, self.tol
+        t0 = time.perf_counter()
+        res = _start(self.fun, self.residual, x0)
+        if res.message:
+            return res
+        if not self.fixed_dt:
+            self.dtm = self.step_limit(res.x)
+        if o.energy_floor is not None and res.energy < o.energy_floor:
+            res.below_floor = True
+        if self.dtm is None:           # no curvature anywhere: nothing is in contact
+            res.converged = res.residual <= tol
+            res.message = "converged" if res.converged else "no curvature: nothing to relax"
+            res.seconds = time.perf_counter() - t0
+            return res
+        self.dynamics(res, res.x, res.grad)
+        return _finish(res, tol, t0, f"not converged after {res.iterations} FIRE steps")
+
+    def dynamics(self, res: MinimizeResult, x, g):
+        """FIRE steps from x (gradient g) until converged, max_iterations, a non-finite energy
+        or the energy floor; the last state into res."""
+        o, tol = self.o, self.tol
+        self.dt = o.dt_start * self.dtm
+        self.alpha = o.alpha_start
+        self.v = np.zeros_like(x)
+        self.positive = 0
+        E, r, it = res.energy, res.residual, 0
+        while r > tol and it < o.max_iterations and not res.below_floor:
+            it += 1
+            x = self.move(x, g)
+            E, g = self.fun(x)
+            res.evaluations += 1
+            if not np.isfinite(E):
+                res.message = f"energy is not finite after {it} FIRE steps"
+                break
+            r = self.residual(x, g)
+            if o.energy_floor is not None and E < o.energy_floor:
+                res.below_floor = True
+            if not self.fixed_dt and o.curvature_every and it % o.curvature_every == 0:
+                self.dtm = self.step_limit(x) or self.dtm
+                self.dt = min(self.dt, self.dtm)
+            if self.callback is not None:
+                res.x, res.energy, res.grad, res.residual = x, E, g, r
+                self.callback(res)
+        res.x, res.energy, res.grad, res.residual = x, E, g, r
+        res.iterations = it
+        res.fallback_iterations = it
+
+    def move(self, x, g):
+        """One semi-implicit Euler step from x (gradient g), velocity and time step adapted
+        first: the new x."""
+        o = self.o
         F = -g
-        power = _dot(F, v)
+        power = _dot(F, self.v)
         if power > 0:
-            positive += 1
-            if positive > n_delay:
-                dt = min(dt * f_inc, dtm)
-                alpha *= f_alpha
+            self.positive += 1
+            if self.positive > o.n_delay:
+                self.dt = min(self.dt * o.f_inc, self.dtm)
+                self.alpha *= o.f_alpha
         else:
-            positive = 0
-            dt = max(dt * f_dec, dt_min * dtm)
-            alpha = alpha_start
-            x = x - 0.5 * dt * v          # take back half of the last (uphill) step
-            v[:] = 0.0
-        v += dt * F
+            self.positive = 0
+            self.dt = max(self.dt * o.f_dec, o.dt_min * self.dtm)
+            self.alpha = o.alpha_start
+            x = x - 0.5 * self.dt * self.v          # take back half of the last (uphill) step
+            self.v[:] = 0.0
+        self.v += self.dt * F
         fn = float(np.sqrt(_dot(F, F)))
         if fn > 0:
-            vn = float(np.sqrt(_dot(v, v)))
-            v = (1.0 - alpha) * v + (alpha * vn / fn) * F
-        dx = dt * v
-        cap = _cap(dx, max_step, block)
+            vn = float(np.sqrt(_dot(self.v, self.v)))
+            self.v = (1.0 - self.alpha) * self.v + (self.alpha * vn / fn) * F
+        dx = self.dt * self.v
+        cap = _cap(dx, self.max_step, o.block)
         if cap < 1.0:
             dx *= cap
-            v *= cap
-        x = x + dx
-        E, g = fun(x)
-        res.evaluations += 1
-        if not np.isfinite(E):
-            res.message = f"energy is not finite after {it} FIRE steps"
-            break
-        r = residual(x, g)
-        if energy_floor is not None and E < energy_floor:
-            res.below_floor = True
-        if not fixed_dt and curvature_every and it % curvature_every == 0:
-            dtm = step_limit(x) or dtm
-            dt = min(dt, dtm)
-        if callback is not None:
-            res.x, res.energy, res.grad, res.residual = x, E, g, r
-            callback(res)
-    res.x, res.energy, res.grad, res.residual = x, E, g, r
-    res.iterations = it
-    res.fallback_iterations = it
-    res.converged = bool(r <= tol)
-    if not res.message:
-        res.message = ("converged" if res.converged else "energy below the floor"
-                       if res.below_floor else f"not converged after {it} FIRE steps")
-    res.seconds = time.perf_counter() - t0
-    return res
+            self.v *= cap
+        return x + dx

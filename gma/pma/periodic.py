@@ -92,7 +92,7 @@ from __future__ import annotations
 
 import itertools
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -101,7 +101,7 @@ from scipy.spatial import cKDTree
 from gma import geometry, hertz
 from gma.conventions import VOIGT_ORDER, affine_map
 from gma.pma import linalg
-from gma.pma.minimize import MinimizeResult, minimize
+from gma.pma.minimize import MinimizeResult, NewtonOptions, minimize
 from gma.tensors import VOIGT_WEIGHTS
 
 ENGINE_NAMES = ("hertz_sphere_sphere_periodic_minimum_image",)
@@ -746,13 +746,15 @@ class PeriodicSystem:
         return geometry.residual(g, self.n_h, self.radius,
                                  contact_forces(self.contacts(x), self.n_h))
 
-    def relax(self, x0, tol: float, max_iterations: int = 500, **kw) -> MinimizeResult:
-        """Minimise the energy at fixed cell from x0 (N, 3) (gma.pma.minimize; x flat)."""
-        kw.setdefault("max_step", 0.25 * self.radius)
-        kw.setdefault("x_scale", self.radius)
+    def relax(self, x0, tol: float, options: NewtonOptions = NewtonOptions(),
+              factor=None) -> MinimizeResult:
+        """Minimise the energy at fixed cell from x0 (N, 3) (gma.pma.minimize; x flat).  The
+        blocks are the spheres' three dofs (whatever options.block says), a Newton step moves a
+        sphere a quarter radius at most, and the L-BFGS steps scale with the radius."""
         return minimize(self.fun, self.hess, np.asarray(x0, dtype=float).ravel(), self.residual,
-                        tol, max_iterations=max_iterations, split=self.split, block=3,
-                        hess_psd=self.hess_psd, **kw)
+                        tol, replace(options, block=3), split=self.split,
+                        hess_psd=self.hess_psd, factor=factor, x_scale=self.radius,
+                        max_step=0.25 * self.radius)
 
     # --- the tangent and measurements ---
 

@@ -112,11 +112,8 @@ class PmaPeriodicEngine(PmaEngine):
         return Relaxed(quantities, contacts, state, 0), m
 
     def relax(self, where: str, recorded: bool, log) -> Relaxed:
-        sc = self.scene.pma
-        fou = sc.first_order_until
-        r = self.system.relax(self.x, sc.tolerance, sc.max_iterations,
-                              first_order_until=fou if fou > 0 else None,
-                              energy_floor=self._floor(), **driver.first_order_options(self.scene))
+        r = self.system.relax(self.x, self.scene.pma.tolerance,
+                              driver.increment_options(self.scene, self._floor()))
         self.x = r.x.reshape(-1, 3)
         relaxed, m = self._measure()
         if not np.isfinite(m["energy"]) or m["max_overlap"] > driver.MAX_OVERLAP * self.system.radius:

@@ -9,13 +9,13 @@ and ``measure`` (energies, wall forces and stress, contact records).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from gma import geometry
 from gma.pma import compiled, kernel
-from gma.pma.minimize import Factor, factorize, minimize
+from gma.pma.minimize import Factor, NewtonOptions, factorize, minimize
 
 # Voigt weights: e_k are tensor components, so d2E/de_k de_l = w_k w_l C_kl V
 # with C the tensor-component Voigt matrix (C44 = C2323).
@@ -167,14 +167,14 @@ class System:
         c = self.contacts(xf)
         return geometry.residual(g, self.law.n_pp, self.radius, self.contact_force_list(c))
 
-    def relax(self, x0, tol: float, max_iterations: int = 500, factor=None, **kw):
-        """Minimise the energy from positions x0 (N, 3): a MinimizeResult (x flat)."""
-        kw.setdefault("max_step", 0.25 * self.radius)
-        kw.setdefault("x_scale", self.radius)
+    def relax(self, x0, tol: float, options: NewtonOptions = NewtonOptions(), factor=None):
+        """Minimise the energy from positions x0 (N, 3): a MinimizeResult (x flat).  The blocks
+        are the spheres' three dofs (whatever options.block says), a Newton step moves a sphere
+        a quarter radius at most, and the L-BFGS steps scale with the radius."""
         return minimize(self.fun, self.hess, np.asarray(x0, dtype=float).ravel(), self.residual,
-                        tol, max_iterations=max_iterations, split=self.split, block=3,
-                        hess_psd=self.hess_psd,
-                        factor=factor, **kw)
+                        tol, replace(options, block=3), split=self.split,
+                        hess_psd=self.hess_psd, factor=factor, x_scale=self.radius,
+                        max_step=0.25 * self.radius)
 
     # --- the exact tangent ---
 
