@@ -3,8 +3,8 @@
     python -m gma crosscheck RUN_DIR      # -> RUN_DIR/tangent_check.csv
 
 For every probe point of a record with a contacts file (YADE's or gma.pma's), the state
-the engine relaxed to (positions and walls of ``contacts/step_NNNN.npz``) is rebuilt in
-gma.pma with the scene's law, and its exact tangent C = (Phi_ee - Xi^T H^-1 Xi) / V is
+the engine relaxed to (positions and walls of ``contacts/step_NNNN.npz``, or positions and
+cell for a periodic cell) is rebuilt in gma.pma with the scene's law, and its exact tangent C = (Phi_ee - Xi^T H^-1 Xi) / V is
 computed twice: at the recorded positions (``at_record``), and after gma.pma relaxes the
 state to its own tolerance from there (``relaxed``; a Newton polish of a state that was
 relaxed to the engine's tolerance, so it stays in the same basin: the energy change is in
@@ -47,6 +47,8 @@ def tangent_of_state(contacts_path, scene) -> dict:
 
     with np.load(contacts_path, allow_pickle=False) as z:
         data = {k: z[k] for k in z.files}
+    if "cell" in data:
+        return _periodic_tangent_of_state(data, scene)
     law = Law.from_scene(scene)
     wp, wn = np.asarray(data["wall_points"], float), np.asarray(data["wall_normals"], float)
     system = System(np.asarray(data["radii"], float), law, wp, wn, wp.mean(axis=0))
@@ -59,6 +61,31 @@ def tangent_of_state(contacts_path, scene) -> dict:
     m1 = system.measure(x1, V)
     t1 = system.tangent(x1, V)
     return {"at_record": t0.hessian, "relaxed": t1.hessian, "energy_record": m0["energy"],
+            "energy_relaxed": m1["energy"], "converged": bool(r.converged),
+            "flags": ";".join(dict.fromkeys(list(t0.flags) + list(t1.flags))),
+            "max_move": float(np.max(np.linalg.norm(x1 - x0, axis=1)))}
+
+
+def _periodic_tangent_of_state(data: dict, scene) -> dict:
+    """tangent_of_state of a periodic cell's state (the contacts file has ``cell``): the cell
+    tangent of gma.pma.periodic at the record and after gma.pma relaxes it in that cell."""
+    from gma import geometry
+    from gma.pma import driver
+    from gma.pma.kernel import Law
+    from gma.pma.periodic import PeriodicSystem
+
+    law = Law.from_scene(scene)
+    system = PeriodicSystem(np.asarray(data["radii"], float), law.n_pp,
+                            np.asarray(data["cell"], float))
+    x0 = np.asarray(data["positions"], float)
+    m0 = system.measure(x0)
+    t0 = system.tangent(x0)
+    floor = geometry.unjammed_energy_floor(system.n, law.n_pp, system.radius)
+    r = system.relax(x0, scene.pma.tolerance, driver.increment_options(scene, floor))
+    x1 = r.x.reshape(-1, 3)
+    m1 = system.measure(x1)
+    t1 = system.tangent(x1)
+    return {"at_record": t0.C, "relaxed": t1.C, "energy_record": m0["energy"],
             "energy_relaxed": m1["energy"], "converged": bool(r.converged),
             "flags": ";".join(dict.fromkeys(list(t0.flags) + list(t1.flags))),
             "max_move": float(np.max(np.linalg.norm(x1 - x0, axis=1)))}

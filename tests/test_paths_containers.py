@@ -167,19 +167,61 @@ def test_periodic_engine_refuses_what_it_does_not_simulate(tmp_path):
 
 
 @pytest.mark.yade
-def test_yade_refuses_a_periodic_scene_before_simulating(tmp_path):
+@pytest.mark.slow
+def test_yade_in_a_periodic_cell_agrees_with_the_exact_cell_tangent(tmp_path):
+    """YADE's periodic Cell (yadelib.PeriodicSim) on tiny's die path: no walls, the cell follows
+    the path, every recorded state has gma.pma's periodic energy and virial stress (the same
+    positions and cell: round-off only), and the relaxed probes as cell deformations give the
+    exact cell tangent of gma.pma at the same state (gma crosscheck).  Measured: energies equal
+    to 2e-15; at eps33 = 0.30 every component within 0.01 %, at 0.25 within 0.9 % (C55), at
+    0.20 the shear components 4-9 % off (C44 is 4 % of C11 there, near jamming) and the normal
+    ones within 0.1 %."""
     require_yade()
-    sc = path_scene(0.0, "periodic")
-    sp = tmp_path / "per.toml"
+    from gma.pma.kernel import Law
+    from gma.pma.periodic import PeriodicSystem
+    sc = path_scene(0.0, "periodic").with_changes(scene={"name": "tinyper"},
+                                                  loading={"probe_eps33": [0.25, 0.30]})
+    root = tmp_path / "tinyper"
+    root.mkdir()
+    sp = root / "scene.toml"
     sp.write_text(scene_mod.to_toml(sc))
-    pk = tmp_path / "packing.npz"
+    pk = root / "packing.npz"
     packing_for_scene(sc).save(pk)
+    out = root / "yade"
     r = subprocess.run(["yade", "-n", "-x", "-j1", str(REPO / "yade_scripts" / "compact.py"),
-                        "--scene", str(sp), "--packing", str(pk), "--out", str(tmp_path / "out"),
-                        "--threads", "1"], cwd=REPO, capture_output=True, text=True, timeout=120)
-    assert r.returncode == 2, r.stdout[-2000:] + r.stderr[-2000:]
-    assert "loading.container = 'periodic'" in r.stderr and "nothing was simulated" in r.stderr
-    assert not (tmp_path / "out" / "steps.csv").exists()
+                        "--scene", str(sp), "--packing", str(pk), "--out", str(out),
+                        "--threads", "1"], cwd=REPO, capture_output=True, text=True,
+                       timeout=900)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-2000:]
+    import json
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["container"] == "periodic" and "wall_thickness" not in meta
+    assert meta["effects"] == ["hertz_normal_contact", "periodic_cell"]
+    assert not any("Box" in f for f in meta["functors"])
+    steps = pd.read_csv(out / "steps.csv")
+    assert (steps["n_wall_contacts"] == 0).all() and (steps["energy_pw"] == 0).all()
+    path = loading_path(sc)
+    law = Law.from_scene(sc)
+    for f in sorted((out / "contacts").glob("step_*.npz")):
+        k = int(f.stem.split("_")[1])
+        row = steps.set_index("step").loc[k]
+        with np.load(f) as z:
+            np.testing.assert_array_equal(z["cell"], path.box_of_step(k).A)
+            system = PeriodicSystem(z["radii"], law.n_pp, z["cell"])
+            m = system.measure(z["positions"])
+        assert m["energy"] == pytest.approx(row["energy"], rel=1e-12), k
+        assert m["sigma"][2, 2] == pytest.approx(row["sigma33"], rel=1e-9), k
+        assert m["sigma"][0, 0] == pytest.approx(row["sigma11"], rel=1e-9), k
+    for cmd in (["fit"], ["crosscheck"]):
+        rr = subprocess.run([sys.executable, "-m", "gma", *cmd, str(out)], cwd=REPO,
+                            capture_output=True, text=True)
+        assert rr.returncode == 0, rr.stderr[-2000:]
+    check = pd.read_csv(out / "tangent_check.csv").set_index("eps33")
+    normal = ["C11", "C22", "C33", "C12", "C13", "C23"]
+    for e in (0.25, 0.30):
+        worst = max(abs(check.loc[e, f"rel_{k}"]) for k in normal)
+        assert worst < 0.01, (e, worst)           # measured 0.01-0.04 %
+    assert check.loc[0.30, "max_rel"] < 0.01      # every component; measured 0.01 %
 
 
 def test_paths_study_report(records, tmp_path):
