@@ -178,19 +178,13 @@ SETTINGS = {
 }
 OLD_SETTING = "d0.5"     # the project's default damping before paper10
 CHOSEN = "d0.3"          # the study's choice (reports/paper10/yade_settings.md)
-PLAIN = ["d0.5", "d0.3", "d0.2", "d0.3-s0.95"]
 # state -> {setting: seeds}; the states run in this order (the cheap probe relaxations
 # first), each seed over all its settings before the next seed, so a cut study has the same
-# repeats of every setting.  The schemes are measured with one repeat where the plain settings
-# have three (a gate: three if one does better); 0.25 and 0.10 have fewer settings (the CPU
-# budget: a path increment past jamming takes about 10,000 DEM steps, 4-5 min of one core here).
+# repeats of every setting.  Every setting has three repeats at every state: three states past
+# jamming (increments to eps33 0.10, 0.15, 0.25) and the probe relaxation at 0.15.
 GRIDS = {
-    "default": {
-        "probe0.15": {**{k: SEEDS for k in PLAIN}, "fire-d0.2": (1,), "density-d0.3": (1,)},
-        "inc0.15": {**{k: SEEDS for k in PLAIN}, "fire-d0.2": (1,), "density-d0.3": (1,)},
-        "inc0.25": {"d0.5": SEEDS, "d0.3": SEEDS},
-        "inc0.10": {"d0.5": SEEDS, "d0.3": SEEDS},
-    },
+    "default": {state: {k: SEEDS for k in SETTINGS}
+                for state in ("probe0.15", "inc0.15", "inc0.25", "inc0.10")},
     # one repeat of two settings on two states: a smoke run of the whole chain
     "quick": {"inc0.15": {"d0.5": (1,), "d0.3": (1,)}, "probe0.15": {"d0.5": (1,), "d0.3": (1,)}},
 }
