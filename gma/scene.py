@@ -179,9 +179,9 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "container": Field(str, "walls",
                            "'walls': the box of six frictionless rigid walls (the paper's die); "
                            "'periodic': a deformable periodic cell of the same size, no walls "
-                           "(the same particles, density and strain path; gma.pma with "
-                           "pma.probes = 'hessian', YADE's periodic Cell with relaxed probes as "
-                           "cell deformations; probes.shear_mode 'tilt').",
+                           "(the same particles, density and strain path; probes are cell "
+                           "deformations, probes.shear_mode 'tilt'; gma.pma's minimum-image "
+                           "cell and YADE's periodic Cell).",
                            _one_of(("walls", "periodic"))),
     },
     "probes": {

@@ -13,6 +13,7 @@ from gma import scene as scene_mod
 from gma.compaction import loading_path
 from gma.packing import packing_for_scene
 from gma import paths
+from gma.conventions import ORTHO9
 from gma.pma import driver
 
 from conftest import REPO, SCENES, require_yade
@@ -161,9 +162,36 @@ def test_periodic_record_names_its_container_and_has_no_wall(records):
 
 
 def test_periodic_engine_refuses_what_it_does_not_simulate(tmp_path):
-    sc = path_scene(0.0, "periodic").with_changes(pma={"probes": "relax"})
-    with pytest.raises(ValueError, match=r"pma.probes = 'relax'.*hessian"):
+    sc = path_scene(0.0, "periodic").with_changes(probes={"shear_mode": "slide"})
+    with pytest.raises(ValueError, match=r"probes.shear_mode = 'slide'.*tilt"):
         driver.make_engine(sc, np.full(sc.particles.count, sc.particles.radius))
+
+
+def test_relaxed_cell_probes_give_the_exact_cell_tangent(tmp_path):
+    """pma.probes = "both" in a periodic cell: the relaxed probes as cell deformations
+    (central, h = 1e-4) against the exact tangent of the same state, fitted by gma fit.
+    Measured on tiny's die path: at eps33 = 0.30 every component within 0.08 %; at 0.25 the
+    normal ones within 0.33 %, C44 30 % off where a contact is made within the probe (the row
+    is flagged nonsmooth, and the point too)."""
+    sc = path_scene(0.0, "periodic").with_changes(pma={"probes": "both"},
+                                                  loading={"probe_eps33": [0.25, 0.30]})
+    pk = tmp_path / "packing.npz"
+    packing_for_scene(sc).save(pk)
+    out = tmp_path / sc.name / "pma"
+    driver.compact(sc, pk, out, log=lambda line: None)
+    from gma.fitrun import fit_run_dir
+    assert fit_run_dir(out) == 0
+    fit = pd.read_csv(out / "fit.csv").set_index("eps33")
+    tangent = pd.read_csv(out / "tangent.csv").set_index("eps33")
+    probes = pd.read_csv(out / "probes.csv")
+    assert len(probes) == 2 * 18 and probes["volume"].nunique() > 2
+    rel = {e: {k: fit.loc[e, k] / tangent.loc[e, f"hess_{k}"] - 1 for k in ORTHO9}
+           for e in (0.25, 0.30)}
+    assert max(abs(v) for v in rel[0.30].values()) < 0.005, rel[0.30]
+    normal = ("C11", "C22", "C33", "C12", "C13", "C23")
+    assert max(abs(rel[0.25][k]) for k in normal) < 0.01, rel[0.25]
+    nonsmooth = probes[probes["flag"].fillna("").str.contains("nonsmooth|rearranged")]
+    assert (nonsmooth["contacts_changed"] > 0).all()
 
 
 @pytest.mark.yade

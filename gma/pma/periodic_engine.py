@@ -14,22 +14,24 @@ contact virial (there are no walls to measure it on).
 Probe points: the exact tangent of the cell (gma.pma.periodic.tangent: affine minus
 non-affine, the second derivative of the relaxed energy per volume with respect to the cell's
 strain), written to tangent.csv and the contacts file as the walled engine writes its own.
-Relaxed probes (``pma.probes = "relax"`` or ``"both"``) as cell deformations are not
-implemented: such a scene is refused when the engine is made, naming the key.
+Relaxed probes (``pma.probes = "relax"`` or ``"both"``): each perturbation deforms the cell
+(and maps the particles with it), the packing relaxes at that cell, and the rows are flagged
+like the walled engine's; they run serially here.
 
 The contacts file keeps the walled layout: ``wall_points``/``wall_normals`` are the cell's
 faces (drawn as the box; no contact touches them, ``is_wall`` is all False) and ``cell`` is H.
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
 
-from gma import geometry
+from gma import geometry, hertz
 from gma.compaction import Box, ProbePoint, Relaxed
-from gma.conventions import effects_of
-from gma.pma import driver, minimize
+from gma.conventions import PROBE_SETS, STRAIN_COLUMNS, effects_of, probe_signs, strain_tensor
+from gma.pma import driver, kernel, minimize
 from gma.pma.engine import PmaEngine
 from gma.pma.periodic import COMPILED, PeriodicSystem
 
@@ -41,16 +43,11 @@ class UnsupportedPeriodicSetting(ValueError):
 @dataclass
 class PeriodicOptions:
     verbose: bool = False
-    executor: object = None       # unused: the tangent needs no probe relaxations
+    executor: object = None       # unused: the cell probes run serially
 
 
 def check_supported(scene) -> None:
     """UnsupportedPeriodicSetting naming the key of anything this engine does not simulate."""
-    if scene.pma.probes != "hessian":
-        raise UnsupportedPeriodicSetting(
-            f"pma.probes = {scene.pma.probes!r}: in a periodic cell gma.pma computes the exact "
-            f"tangent only; set pma.probes = \"hessian\" (relaxed probes as cell deformations "
-            f"are not implemented)")
     if scene.probes.shear_mode != "tilt":
         raise UnsupportedPeriodicSetting(
             f"probes.shear_mode = {scene.probes.shear_mode!r}: a periodic cell has no walls to "
@@ -128,13 +125,87 @@ class PmaPeriodicEngine(PmaEngine):
 
     def probe(self, step: int, eps33: float, checkpoint, where: str, record_rows,
               log) -> ProbePoint:
-        _, _, state = self.last
-        tangent = self.system.tangent(self.x)
-        if state == geometry.STATE_NOT_CONVERGED and state not in tangent.flags:
-            tangent.flags.append(state)
-        self.tangents.append(step, eps33, tangent)
-        notes = [f"C33 = {tangent.C[2, 2]:.4g} Pa"]
-        if tangent.flags:
-            notes.append(f"tangent {';'.join(tangent.flags)}")
-        return ProbePoint([], {"C_hessian": tangent.C, "C_affine": tangent.affine,
-                               "C_nonaffine": tangent.nonaffine}, notes)
+        """The exact cell tangent and/or the relaxed probes as cell deformations
+        (scene.pma.probes)."""
+        _, m, state = self.last
+        tangent, contacts, notes = None, {}, []
+        if self.scene.pma.probes in ("hessian", "both"):
+            tangent = self.system.tangent(self.x)
+            if state == geometry.STATE_NOT_CONVERGED and state not in tangent.flags:
+                tangent.flags.append(state)
+            contacts = {"C_hessian": tangent.C, "C_affine": tangent.affine,
+                        "C_nonaffine": tangent.nonaffine}
+            notes.append(f"C33 = {tangent.C[2, 2]:.4g} Pa")
+            if tangent.flags:
+                notes.append(f"tangent {';'.join(tangent.flags)}")
+        rows = []
+        if self.scene.pma.probes in ("relax", "both"):
+            box = self.box
+            if state == geometry.STATE_UNJAMMED:
+                rows = driver.unjammed_probe_rows(self.system, box.A, box.c, self.x, step,
+                                                  self.scene, {**m, "energy_pp": m["energy"],
+                                                               "energy_pw": 0.0})
+            else:
+                rows = self._relaxed_probes(step, m, tangent,
+                                            log if self.options.verbose else None)
+            record_rows(rows)
+        if tangent is not None:
+            self.tangents.append(step, eps33, tangent)
+        return ProbePoint(rows, contacts, notes)
+
+    def _relaxed_probes(self, step: int, m: dict, tangent, progress) -> list[dict]:
+        """Each perturbation of the probe set as a deformation of the cell (the particles
+        mapped with it, gma.geometry.deform in tilt mode), relaxed at that cell; the cell is
+        restored afterwards.  Rows and flags as the walled engine's (driver.relax_probes,
+        driver.flag_rearrangements), with the first strain derivative of the energy from the
+        contacts (the cell's own: every contact is a pair)."""
+        scene, system, x, box = self.scene, self.system, self.x, self.box
+        pr = scene.probes
+        c0 = system.contacts(x)
+        keys0 = _pair_keys(c0)
+        f0 = hertz.force(self.law.n_pp, c0.g)
+        phi_e = (f0 * c0.d) @ kernel.voigt_products(c0.u)[1]
+        items = [(name, unit, sign) for name, unit in PROBE_SETS[pr.set]
+                 for sign in probe_signs(pr.scheme)]
+        rows = []
+        try:
+            for done, (name, unit, sign) in enumerate(items, start=1):
+                rows.append(self._relax_one(step, name, unit, sign, keys0))
+                if progress:
+                    r = rows[-1]
+                    progress(f"    probe {name:>5} {sign:+d} ({done}/{len(items)}): "
+                             f"{r['iterations']} it, residual {r['residual']:.1e}, "
+                             f"{r['seconds']:.2f} s{'' if not r['flag'] else ' ' + r['flag']}")
+        finally:
+            system.set_cell(box.A)
+        driver.flag_rearrangements(rows, m["energy"], phi_e,
+                                   driver.tangent_K(tangent) if tangent is not None else None,
+                                   floor_abs=driver.energy_floor(self.law, system.radius))
+        for row in rows:
+            row.pop("q", None)
+        return rows
+
+    def _relax_one(self, step: int, name: str, unit, sign: int, keys0) -> dict:
+        scene, system, box = self.scene, self.system, self.box
+        h = scene.probes.magnitude
+        t0 = time.perf_counter()
+        de = [h * sign * float(u) for u in unit]
+        A2, _, x2 = geometry.deform(box.A, box.c, self.x, strain_tensor(de), "tilt")
+        system.set_cell(A2)
+        r = system.relax(x2, scene.pma.tolerance,
+                         driver.newton_options(scene, None, self._floor()))
+        mr = system.measure(r.x)
+        state = geometry.classify_state(mr["energy"], system.n, self.law.n_pp, system.radius,
+                                        mr["residual"], scene.pma.tolerance)
+        return {"step": step, "probe": name, "sign": sign, **dict(zip(STRAIN_COLUMNS, de)),
+                "energy": mr["energy"], "residual": mr["residual"], "iterations": r.iterations,
+                "seconds": time.perf_counter() - t0,
+                "flag": "" if state == geometry.STATE_JAMMED else state,
+                "energy_pp": mr["energy"], "energy_pw": 0.0, "volume": geometry.volume(A2),
+                "magnitude": h,
+                "contacts_changed": len(keys0 ^ _pair_keys(system.contacts(r.x)))}
+
+
+def _pair_keys(c) -> set:
+    """The contacts of a periodic contact set as (i, j, image) keys."""
+    return set(zip(c.i.tolist(), c.j.tolist(), map(tuple, np.asarray(c.n, dtype=int).tolist())))
