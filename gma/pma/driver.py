@@ -444,6 +444,16 @@ def flag_rearrangements(rows, E0: float, phi_e, K=None, tol: float = REARRANGEME
     return rows
 
 
+def flag_probe_rows(rows, E0: float, phi_e, tangent, law: kernel.Law, radius: float) -> list:
+    """flag_rearrangements of a probe point's rows against the tangent's K when there is one,
+    at the relaxation's energy resolution; the rows without their working column q."""
+    flag_rearrangements(rows, E0, phi_e, tangent_K(tangent) if tangent is not None else None,
+                        floor_abs=energy_floor(law, radius))
+    for row in rows:
+        row.pop("q", None)
+    return rows
+
+
 def tangent_K(tangent) -> np.ndarray:
     """d2E/de2 (6, 6) J of a Tangent (e_k tensor components)."""
     return tangent.hessian * np.outer(VOIGT_WEIGHTS, VOIGT_WEIGHTS) * tangent.volume

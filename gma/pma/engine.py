@@ -191,9 +191,4 @@ class PmaEngine:
             progress=progress,
             first_order_until=(scene.pma.first_order_until or None) if no_network else None,
             executor=self.options.executor)
-        driver.flag_rearrangements(rows, m["energy"], phi_e,
-                                   driver.tangent_K(tangent) if tangent is not None else None,
-                                   floor_abs=driver.energy_floor(self.law, system.radius))
-        for row in rows:
-            row.pop("q", None)
-        return rows
+        return driver.flag_probe_rows(rows, m["energy"], phi_e, tangent, self.law, system.radius)

@@ -178,12 +178,7 @@ class PmaPeriodicEngine(PmaEngine):
                              f"{r['seconds']:.2f} s{'' if not r['flag'] else ' ' + r['flag']}")
         finally:
             system.set_cell(box.A)
-        driver.flag_rearrangements(rows, m["energy"], phi_e,
-                                   driver.tangent_K(tangent) if tangent is not None else None,
-                                   floor_abs=driver.energy_floor(self.law, system.radius))
-        for row in rows:
-            row.pop("q", None)
-        return rows
+        return driver.flag_probe_rows(rows, m["energy"], phi_e, tangent, self.law, system.radius)
 
     def _relax_one(self, step: int, name: str, unit, sign: int, keys0) -> dict:
         scene, system, box = self.scene, self.system, self.box
