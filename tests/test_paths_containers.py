@@ -51,6 +51,14 @@ def test_same_volume_strain_and_members():
         assert V(r1, e1) == pytest.approx(1 - e0, abs=3e-6)
     assert m["tinyp-r0-walls"].hash != base.hash          # hessian probes: another record
     assert m["tinyp-r0-walls-n300"].particles.count == 300
+    # other seeds: the die's pair at every size, named by seed; the base seed's names unchanged
+    ms = dict(paths.members(base, [0.0], ["walls", "periodic"], [300], seeds=[1, 2]))
+    assert list(ms) == ["tinyp-r0-walls", "tinyp-r0-periodic", "tinyp-r0-walls-n300",
+                        "tinyp-r0-periodic-n300", "tinyp-r0-walls-seed2",
+                        "tinyp-r0-periodic-seed2", "tinyp-r0-walls-seed2-n300",
+                        "tinyp-r0-periodic-seed2-n300"]
+    assert ms["tinyp-r0-periodic-seed2-n300"].particles.seed == 2
+    assert ms["tinyp-r0-walls"].hash == m["tinyp-r0-walls"].hash
 
 
 def _make(root, sc, pk):
