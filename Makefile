@@ -35,7 +35,7 @@ help:
 	@echo "make variation [SCENE=demo]         sources of variation: seeds, 1e-9 R path, minimisers"
 	@echo "make jamming [SCENE=demo] [ENGINE=pma|yade]  the jamming point of the run (bisection)"
 	@echo "make jamming-periodic                 periodic jamming against the literature (docs/jamming.md)"
-	@echo "make paths [SCENE=small] [RATIOS=\"0 0.5 1\"] [CONTAINERS=\"walls periodic\"] [SIZES=\"500 2000\"]  other strain paths, the periodic cell, state functions"
+	@echo "make paths [SCENE=small] [RATIOS=\"0 0.5 1\"] [CONTAINERS=\"walls periodic\"] [SIZES=\"500 2000\"] [PATHS_SEEDS=\"2 3\"] [ENGINE=pma|yade]  other strain paths, the periodic cell, state functions"
 	@echo "make bench [BENCH=quick]             speed figures (printed and runs/bench/bench.csv)"
 	@echo "make docs                            docs/performance.md's tables from the existing CSVs"
 	@echo "make test                            the whole test suite (what CI runs)"
@@ -186,13 +186,17 @@ ensemble: | $(VENV_STAMP)
 # members runs/<scene>-r<r>-<container>[-n<N>]/, exact tangent only (PMA_PROBES=relax for the
 # relaxed probes between walls); reports/<scene>-paths/paths.md (paths, boundary effect, state
 # functions, the out-of-sample prediction).
+# PATHS_SEEDS: the die's pair at other packing seeds too (the boundary effect's seed spread);
+# ENGINE=yade on the command line runs the members with YADE (reports/<scene>-paths-yade/).
 RATIOS ?= 0 0.5 1
 CONTAINERS ?= walls periodic
+PATHS_SEEDS ?=
 paths: | $(VENV_STAMP)
 	OMP_NUM_THREADS=1 $(PYTHON) -m gma.paths $(SCENE) --ratios "$(RATIOS)" --containers "$(CONTAINERS)" \
-	  --sizes "$(SIZES)" $(if $(PMA_PROBES),--pma-probes $(PMA_PROBES)) --runs runs
+	  --sizes "$(SIZES)" --seeds "$(PATHS_SEEDS)" --engine $(ENSEMBLE_ENGINE) \
+	  $(if $(PMA_PROBES),--pma-probes $(PMA_PROBES)) --runs runs
 	$(PYTHON) -m analysis paths-study $(SCENE) --ratios "$(RATIOS)" --containers "$(CONTAINERS)" \
-	  --sizes "$(SIZES)" --runs runs --out reports
+	  --sizes "$(SIZES)" --seeds "$(PATHS_SEEDS)" --engine $(ENSEMBLE_ENGINE) --runs runs --out reports
 
 # Sources of variation (gma.variation): other seeds, the same packing perturbed by 1e-9 R, and
 # other minimisers (pma: scipy L-BFGS-B, FIRE), VARIATION_N members each; the report's

@@ -59,7 +59,8 @@ def _paths_study(args) -> int:
     from analysis.paths import write_study
     res = write_study(args.scene, [float(v) for v in args.ratios.split()],
                       args.containers.split(), [int(v) for v in args.sizes.split()],
-                      args.runs, args.out, args.engine)
+                      args.runs, args.out, args.engine,
+                      seeds=[int(v) for v in args.seeds.split()])
     print(res["md"])
     for m in res["missing"]:
         print(f"missing: {m}")
@@ -96,11 +97,12 @@ def main(argv=None) -> int:
     p.add_argument("--name", default=None, help="report name (default: the runs joined by '+')")
     p.set_defaults(func=_paths)
     p = sub.add_parser("paths-study", help="the members of gma.paths (make paths): paths, "
-                       "boundary effect, state functions: reports/<scene>-paths/paths.md")
+                       "boundary effect, state functions: reports/<scene>-paths[-yade]/paths.md")
     p.add_argument("scene")
     p.add_argument("--ratios", default="0 0.5 1")
     p.add_argument("--containers", default="walls periodic")
     p.add_argument("--sizes", default="")
+    p.add_argument("--seeds", default="", help="the other packing seeds of the die's pair")
     _run_options(p)
     p.set_defaults(func=_paths_study)
     args = parser.parse_args(argv)

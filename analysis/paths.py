@@ -225,13 +225,21 @@ def boundary_table(walls: sf.PathTable, periodic: sf.PathTable) -> pd.DataFrame:
 
 
 def boundary_decay(by_size: dict) -> dict:
-    """{N: median over points of max |relative C difference| of the normal components} and the
-    size at which a N^(-1/3) law (surface over volume) fitted to them reaches 5 %."""
-    med = {}
-    for n, tab in sorted(by_size.items()):
-        normal = tab[["C11", "C33", "C13", "C12"]].abs().max(axis=1)
-        med[n] = float(normal.median())
-    out = {"median_normal": med}
+    """The die's boundary effect against N from {N: [boundary_table of each seed]}: per N the
+    median over points of max |relative C difference| of the normal components, its mean over
+    the seeds with a t interval (gma.stats.t_interval; one seed: no interval), and the size at
+    which a N^(-1/3) law (surface over volume) fitted to the means reaches 5 %."""
+    from gma.stats import t_interval
+    per_seed, med, spread = {}, {}, {}
+    for n, tabs in sorted(by_size.items()):
+        vals = [float(t[["C11", "C33", "C13", "C12"]].abs().max(axis=1).median())
+                for t in (tabs if isinstance(tabs, list) else [tabs])]
+        per_seed[n] = vals
+        med[n] = float(np.mean(vals))
+        if len(vals) >= 2:
+            mean, lo, hi, sd, k = t_interval(vals)
+            spread[n] = {"sd": sd, "lo": lo, "hi": hi, "seeds": k}
+    out = {"median_normal": med, "per_seed": per_seed, "spread": spread}
     ns = np.array([n for n, v in med.items() if v > 0])
     if len(ns) >= 2:
         vs = np.array([med[n] for n in ns])
@@ -243,15 +251,18 @@ def boundary_decay(by_size: dict) -> dict:
 
 
 def write_study(scene: str, ratios, containers, sizes=(), runs="runs", out="reports",
-                engine="pma") -> dict:
-    """reports/<scene>-paths/paths.md: the members of gma.paths (paths, boundary effect, state
-    functions, prediction) with their figures and tables."""
+                engine="pma", seeds=()) -> dict:
+    """reports/<scene>-paths[-yade]/paths.md: the members of gma.paths (paths, boundary effect
+    with its seed spread when ``seeds`` were run, state functions, prediction) with their
+    figures and tables."""
     from gma import scene as scene_mod
     base = scene_mod.load(scene_mod.resolve(scene, Path(__file__).resolve().parent.parent / "scenes"))
-    name = f"{base.name}-paths"
+    name = f"{base.name}-paths" + ("" if engine == "pma" else f"-{engine}")
     odir = Path(out) / name
     odir.mkdir(parents=True, exist_ok=True)
-    found, missing = _member_tables(base, ratios, containers, sizes, runs, engine)
+    every, missing = _member_tables(base, ratios, containers, sizes, runs, engine, seeds)
+    seed0 = base.particles.seed
+    found = {k[:3]: t for k, t in every.items() if k[3] == seed0}
     lines = [f"# Beyond the die: {scene} on {len(set(k[0] for k in found))} strain paths, "
              f"{', '.join(sorted(set(k[1] for k in found)))} ({engine})", ""]
     if missing:
@@ -260,7 +271,7 @@ def write_study(scene: str, ratios, containers, sizes=(), runs="runs", out="repo
     N0 = base.particles.count
     res = {"md": odir / "paths.md", "missing": missing}
     lines += _paths_lines(found, N0)
-    boundary_lines, boundary = _boundary_section(found, ratios, sizes, N0, odir)
+    boundary_lines, boundary = _boundary_section(every, ratios, sizes, N0, seed0, odir)
     lines += boundary_lines
     res.update(boundary)
     for c in containers:
@@ -276,12 +287,14 @@ def write_study(scene: str, ratios, containers, sizes=(), runs="runs", out="repo
     return res
 
 
-def _member_tables(base, ratios, containers, sizes, runs, engine):
-    """({(lateral ratio, container, sphere count): PathTable}, [the members without one])."""
+def _member_tables(base, ratios, containers, sizes, runs, engine, seeds=()):
+    """({(lateral ratio, container, sphere count, seed): PathTable}, [the members without
+    one])."""
     from gma import paths as paths_mod
     found, missing = {}, []
-    for mname, sc in paths_mod.members(base, ratios, containers, sizes, None):
-        key = (sc.loading.lateral_ratio, sc.loading.container, sc.particles.count)
+    for mname, sc in paths_mod.members(base, ratios, containers, sizes, None, seeds):
+        key = (sc.loading.lateral_ratio, sc.loading.container, sc.particles.count,
+               sc.particles.seed)
         try:
             found[key] = path_table(Path(runs) / mname / engine, engine, mname)
         except PathDataError as exc:
@@ -302,9 +315,12 @@ def _paths_lines(found: dict, count: int) -> list:
     return lines
 
 
-def _boundary_section(found: dict, ratios, sizes, N0: int, odir: Path) -> tuple[list, dict]:
+def _boundary_section(every: dict, ratios, sizes, N0: int, seed0: int,
+                      odir: Path) -> tuple[list, dict]:
     """Walls against periodic on every path with both (paths_boundary.csv), and the die's
-    boundary effect against the sphere count; (lines, {"decay", "boundary"} when made)."""
+    boundary effect against the sphere count over the seeds run; (lines, {"decay",
+    "boundary"} when made)."""
+    found = {k[:3]: t for k, t in every.items() if k[3] == seed0}
     pairs = {r: (found[(r, "walls", N0)], found[(r, "periodic", N0)])
              for r in ratios if (r, "walls", N0) in found and (r, "periodic", N0) in found}
     if not pairs:
@@ -317,17 +333,21 @@ def _boundary_section(found: dict, ratios, sizes, N0: int, odir: Path) -> tuple[
              "|---|" + "---|" * len(BOUNDARY_QUANTITIES)]
     frames = []
     for r, (w, p) in pairs.items():
-        bt = boundary_table(w, p).assign(lateral_ratio=r, count=N0)
+        bt = boundary_table(w, p).assign(lateral_ratio=r, count=N0, seed=seed0)
         frames.append(bt)
         cells = [(f"{100 * bt[q].median():+.1f} %" if q in ORTHO9 or q in sf.STIFFNESS_PARAMS
                   else f"{bt[q].median():+.3f}") for q in BOUNDARY_QUANTITIES]
         lines.append(f"| r = {r:g} | " + " | ".join(cells) + " |")
-    by_size = {N0: frames[[r for r in pairs].index(0.0)]} if 0.0 in pairs else {}
-    for n in sizes:
-        if (0.0, "walls", n) in found and (0.0, "periodic", n) in found and n != N0:
-            bt = boundary_table(found[(0.0, "walls", n)], found[(0.0, "periodic", n)])
-            frames.append(bt.assign(lateral_ratio=0.0, count=n))
-            by_size[n] = bt
+    by_size = {}
+    for n in [N0] + [int(v) for v in sizes if int(v) != N0]:
+        for seed in sorted({k[3] for k in every}):
+            w, p = every.get((0.0, "walls", n, seed)), every.get((0.0, "periodic", n, seed))
+            if w is None or p is None:
+                continue
+            bt = boundary_table(w, p)
+            if not (n == N0 and seed == seed0):
+                frames.append(bt.assign(lateral_ratio=0.0, count=n, seed=seed))
+            by_size.setdefault(n, []).append(bt)
     pd.concat(frames, ignore_index=True).to_csv(odir / "paths_boundary.csv", index=False)
     res = {}
     if len(by_size) >= 2:
@@ -340,12 +360,17 @@ def _boundary_section(found: dict, ratios, sizes, N0: int, odir: Path) -> tuple[
 
 def _decay_lines(dec: dict) -> list:
     lines = ["", "The die's boundary effect against the sphere count (median over the "
-             "probe points of the largest |relative difference| of C11, C33, C13, C12):", "",
-             "| N | boundary effect |", "|---|---|"]
-    lines += [f"| {n} | {100 * v:.1f} % |" for n, v in dec["median_normal"].items()]
+             "probe points of the largest |relative difference| of C11, C33, C13, C12; "
+             "mean over the packing seeds, with the t 95 % interval of that mean where "
+             "there are two or more):", "",
+             "| N | seeds | boundary effect | 95 % interval | per seed |", "|---|---|---|---|---|"]
+    for n, v in dec["median_normal"].items():
+        sp = dec["spread"].get(n)
+        ci = f"[{100 * sp['lo']:.1f}, {100 * sp['hi']:.1f}] %" if sp else "one seed"
+        each = ", ".join(f"{100 * x:.1f}" for x in dec["per_seed"][n])
+        lines.append(f"| {n} | {len(dec['per_seed'][n])} | {100 * v:.1f} % | {ci} | {each} |")
     if "exponent" in dec:
         lines += ["", f"Fitted exponent of N: {dec['exponent']:.2f} (a surface effect "
                   f"is -1/3); on the N^(-1/3) law the walled die's C is within 5 % of the "
-                  f"periodic one from N = {dec['n_for_5pct_third_law']:.0f} spheres. One "
-                  f"packing per size: the seed spread (make ensemble) is the yardstick."]
+                  f"periodic one from N = {dec['n_for_5pct_third_law']:.0f} spheres."]
     return lines
