@@ -700,8 +700,17 @@ def _fmt_int(v, lo, hi, digits=4):
 
 def summary_markdown(jam_rows, state_rows, exponent_rows, commands=()) -> str:
     """The summary: jamming points per N, exponents over the whole range and per decade."""
-    from gma import jamming
+    sizes = sorted({int(r["N"]) for r in exponent_rows})
+    lines = _summary_header(commands) + _jamming_point_lines(jam_rows)
+    lines += _whole_range_lines(exponent_rows, sizes)
+    for shifted in (False, True):
+        lines += _local_exponent_lines(exponent_rows, sizes, shifted)
+    lines += _cost_lines(jam_rows, state_rows) + _offset_lines(state_rows)
+    lines.append("")
+    return "\n".join(lines)
 
+
+def _summary_header(commands) -> list:
     lines = ["# Jamming of frictionless Hertz spheres in a periodic cube", ""]
     if commands:
         lines += ["Regenerate (the commands that filled this directory, in order; complete "
@@ -710,106 +719,131 @@ def summary_markdown(jam_rows, state_rows, exponent_rows, commands=()) -> str:
               f"phi_J by bisection (relative bracket {PHI_RTOL:g}) on the energy floor "
               f"{geometry.UNJAMMED_ENERGY_PER_PARTICLE:g} n_H R^2.5 per particle; intervals "
               f"95 % Student t over the seeds.", ""]
-    lines += ["## Jamming points", "",
-              "phi_J: the energy floor's crossing (the onset itself lies delta below it: last "
-              "section).  Z_J, rattlers and N_c - N_iso (N_iso = 3 (N' - 1) + 1) at the jammed "
-              "end of the bracket.", "",
-              "| N | seeds | phi_J | Z_J (rattlers removed) | Z_iso(N') = 6 - 4/N' | "
-              "rattlers (fraction) | N_c - N_iso per seed | s per seed |",
-              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    return lines
+
+
+def _jamming_point_lines(jam_rows) -> list:
+    lines = ["## Jamming points", "",
+             "phi_J: the energy floor's crossing (the onset itself lies delta below it: last "
+             "section).  Z_J, rattlers and N_c - N_iso (N_iso = 3 (N' - 1) + 1) at the jammed "
+             "end of the bracket.", "",
+             "| N | seeds | phi_J | Z_J (rattlers removed) | Z_iso(N') = 6 - 4/N' | "
+             "rattlers (fraction) | N_c - N_iso per seed | s per seed |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for s in jamming_summary(jam_rows):
         lines.append(f"| {s['N']} | {s['seeds']} | {_fmt_int(s['phi_J'], s['phi_J_lo'], s['phi_J_hi'])} "
                      f"| {_fmt_int(s['Z_J'], s['Z_J_lo'], s['Z_J_hi'], 3)} | {s['Z_iso_N']:.3f} "
                      f"| {s['rattlers_mean']:.1f} ({100 * s['rattler_fraction']:.1f} %) "
                      f"| {', '.join(str(e) for e in s['excess_contacts'])} "
                      f"| {s['seconds_per_seed']:.0f} |")
-    sizes = sorted({int(r["N"]) for r in exponent_rows})
+    return lines
+
+
+def _exponent_row(exponent_rows, q: str, n: int, decade: str) -> str:
+    rr = [r for r in exponent_rows if r["quantity"] == q and int(r["N"]) == n
+          and r["decade"] == decade]
+    return _exp_cell(rr[0]) if rr else ""
+
+
+def _exponent_table(exponent_rows, header: list, columns) -> list:
+    """Rows per quantity (expected exponent, then a cell per (N, decade) of ``columns``)."""
+    from gma import jamming
+    lines = ["| quantity | expected | " + " | ".join(header) + " |",
+             "| --- | --- |" + " --- |" * len(header)]
+    for q in list(QUANTITIES) + list(EXTRAS):
+        cells = [_exponent_row(exponent_rows, q, n, d) for n, d in columns]
+        exp = jamming.HERTZ_EXPONENTS[EXTRAS[q][1] if q in EXTRAS else q]
+        lines.append(f"| {q} | {exp:g} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _whole_range_lines(exponent_rows, sizes) -> list:
+    lines = []
     for key, title in (("all", "## Exponents over the whole range (against dphi)"),
                        ("+delta all", "## Exponents over the whole range against dphi + delta")):
-        lines += ["", title, "",
-                  "| quantity | expected | " + " | ".join(f"N = {n}" for n in sizes) + " |",
-                  "| --- | --- |" + " --- |" * len(sizes)]
-        for q in list(QUANTITIES) + list(EXTRAS):
-            cells = []
-            for n in sizes:
-                rr = [r for r in exponent_rows if r["quantity"] == q and int(r["N"]) == n
-                      and r["decade"] == key]
-                cells.append(_exp_cell(rr[0]) if rr else "")
-            exp = jamming.HERTZ_EXPONENTS[EXTRAS[q][1] if q in EXTRAS else q]
-            lines.append(f"| {q} | {exp:g} | " + " | ".join(cells) + " |")
+        lines += ["", title, ""]
+        lines += _exponent_table(exponent_rows, [f"N = {n}" for n in sizes],
+                                 [(n, key) for n in sizes])
     lines += ["", "Cell: exponent [95 % interval] (yes/no: the expected value inside); "
               "(k <= 0) counts states with a non-positive value, left out of the log-log fit.",
               ""]
-    for shifted in (False, True):
-        if shifted:
-            lines += ["## Local exponents against dphi + delta", "",
-                      "delta per seed from its pressure (last section; fitted with a free "
-                      "exponent): the distance to the onset of rigidity rather than to the "
-                      "energy floor's crossing; decades of dphi + delta.", ""]
-        else:
-            lines += ["## Local exponents per decade of dphi", ""]
-        prefix = "+delta " if shifted else ""
-        for n in sizes:
-            decs = []
-            for r in exponent_rows:
-                dn = r["decade"]
-                if int(r["N"]) != n or not dn.startswith(prefix) or dn.endswith("all"):
-                    continue
-                if not shifted and dn.startswith("+delta"):
-                    continue
-                if dn not in decs:
-                    decs.append(dn)
-            decs.sort(key=lambda t: float(t[len(prefix):].split("..")[0]))
-            if not decs:
-                continue
-            lines += [f"N = {n}", "", "| quantity | expected | "
-                      + " | ".join(t[len(prefix):] for t in decs) + " |",
-                      "| --- | --- |" + " --- |" * len(decs)]
-            for q in list(QUANTITIES) + list(EXTRAS):
-                cells = []
-                for dname in decs:
-                    rr = [r for r in exponent_rows if r["quantity"] == q and int(r["N"]) == n
-                          and r["decade"] == dname]
-                    cells.append(_exp_cell(rr[0]) if rr else "")
-                exp = jamming.HERTZ_EXPONENTS[EXTRAS[q][1] if q in EXTRAS else q]
-                lines.append(f"| {q} | {exp:g} | " + " | ".join(cells) + " |")
-            lines.append("")
-    conv = [r for r in state_rows]
-    bad = [r for r in conv if not _truthy(r["converged"])]
+    return lines
+
+
+def _decades(exponent_rows, n: int, prefix: str, shifted: bool) -> list:
+    decs = []
+    for r in exponent_rows:
+        dn = r["decade"]
+        if int(r["N"]) != n or not dn.startswith(prefix) or dn.endswith("all"):
+            continue
+        if not shifted and dn.startswith("+delta"):
+            continue
+        if dn not in decs:
+            decs.append(dn)
+    decs.sort(key=lambda t: float(t[len(prefix):].split("..")[0]))
+    return decs
+
+
+def _local_exponent_lines(exponent_rows, sizes, shifted: bool) -> list:
+    if shifted:
+        lines = ["## Local exponents against dphi + delta", "",
+                 "delta per seed from its pressure (last section; fitted with a free "
+                 "exponent): the distance to the onset of rigidity rather than to the "
+                 "energy floor's crossing; decades of dphi + delta.", ""]
+    else:
+        lines = ["## Local exponents per decade of dphi", ""]
+    prefix = "+delta " if shifted else ""
+    for n in sizes:
+        decs = _decades(exponent_rows, n, prefix, shifted)
+        if not decs:
+            continue
+        lines += [f"N = {n}", ""]
+        lines += _exponent_table(exponent_rows, [t[len(prefix):] for t in decs],
+                                 [(n, d) for d in decs])
+        lines.append("")
+    return lines
+
+
+def _cost_lines(jam_rows, state_rows) -> list:
+    bad = [r for r in state_rows if not _truthy(r["converged"])]
     sec, cpu = {}, {}
-    for r in conv:
+    for r in state_rows:
         sec.setdefault(int(r["N"]), []).append(float(r["seconds"]))
         cpu.setdefault(int(r["N"]), []).append(r.get("cpu_seconds"))
     jam = {s["N"]: s for s in jamming_summary(jam_rows)}
-    lines += ["## Cost and convergence", "",
-              f"{len(conv)} states, {len(bad)} not converged (left out of the fits)"
-              + (": " + ", ".join(f"N={r['N']} seed={r['seed']} dphi={float(r['dphi']):.2g} "
-                                  f"({r['flags']})" for r in bad[:10]) if bad else "") + ".", "",
-              "Wall seconds are under whatever else the machine runs; CPU seconds are this "
-              "process's (one thread).", "",
-              "| N | states | wall s per state (mean, max) | CPU s per state (mean) | start + "
-              "bisection wall s per seed | CPU s per seed |",
-              "| --- | --- | --- | --- | --- | --- |"]
+    lines = ["## Cost and convergence", "",
+             f"{len(state_rows)} states, {len(bad)} not converged (left out of the fits)"
+             + (": " + ", ".join(f"N={r['N']} seed={r['seed']} dphi={float(r['dphi']):.2g} "
+                                 f"({r['flags']})" for r in bad[:10]) if bad else "") + ".", "",
+             "Wall seconds are under whatever else the machine runs; CPU seconds are this "
+             "process's (one thread).", "",
+             "| N | states | wall s per state (mean, max) | CPU s per state (mean) | start + "
+             "bisection wall s per seed | CPU s per seed |",
+             "| --- | --- | --- | --- | --- | --- |"]
     for n in sorted(sec):
         j = jam.get(n, {})
         lines.append(f"| {n} | {len(sec[n])} | {np.mean(sec[n]):.2f}, {np.max(sec[n]):.2f} "
                      f"| {_fmt_known(_mean_known(cpu[n]), 2)} "
                      f"| {j.get('seconds_per_seed', math.nan):.0f} "
                      f"| {_fmt_known(j.get('cpu_per_seed', math.nan), 0)} |")
+    return lines
+
+
+def _offset_lines(state_rows) -> list:
     off = onset_offsets(state_rows)
-    if off:
-        lines += ["", "## Offset of the floor crossing from the onset", "",
-                  f"p = A (dphi + delta)^beta fitted per seed for dphi <= {OFFSET_DPHI_MAX:g} "
-                  f"(three parameters, nothing assumed of beta): delta is how far below the "
-                  f"bisection's phi_J (the energy floor's crossing) the pressure extrapolates to "
-                  f"zero; beta the pressure exponent measured from there.", "",
-                  "| N | seeds | delta | beta |", "| --- | --- | --- | --- |"]
-        for o in off:
-            lines.append(f"| {o['N']} | {o['seeds']} | "
-                         f"{o['delta']:.2e} [{o['delta_lo']:.2e}, {o['delta_hi']:.2e}] | "
-                         f"{_fmt_int(o['beta'], o['beta_lo'], o['beta_hi'], 3)} |")
-    lines.append("")
-    return "\n".join(lines)
+    if not off:
+        return []
+    lines = ["", "## Offset of the floor crossing from the onset", "",
+             f"p = A (dphi + delta)^beta fitted per seed for dphi <= {OFFSET_DPHI_MAX:g} "
+             f"(three parameters, nothing assumed of beta): delta is how far below the "
+             f"bisection's phi_J (the energy floor's crossing) the pressure extrapolates to "
+             f"zero; beta the pressure exponent measured from there.", "",
+             "| N | seeds | delta | beta |", "| --- | --- | --- | --- |"]
+    for o in off:
+        lines.append(f"| {o['N']} | {o['seeds']} | "
+                     f"{o['delta']:.2e} [{o['delta_lo']:.2e}, {o['delta_hi']:.2e}] | "
+                     f"{_fmt_int(o['beta'], o['beta_lo'], o['beta_hi'], 3)} |")
+    return lines
 
 
 def _mean_known(values) -> float:
@@ -985,16 +1019,9 @@ def _estimate_left(done_seconds: dict, todo: list, current=None, elapsed_current
 
 
 def main(argv=None) -> int:
-    from gma.progress import format_duration
-
     ap = parser()
     a = ap.parse_args(argv)
-    if not (0 < a.dphi_min < a.dphi_max <= 0.2):
-        ap.error(f"--dphi-min {a.dphi_min} / --dphi-max {a.dphi_max}: need 0 < min < max <= 0.2")
-    if a.per_decade < 1:
-        ap.error(f"--per-decade {a.per_decade}: at least 1")
-    if not (0.66 <= a.phi_start <= 0.9):
-        ap.error(f"--phi-start {a.phi_start}: between 0.66 (above random close packing) and 0.9")
+    _check_arguments(ap, a)
     grid = dphi_grid(a.dphi_min, a.dphi_max, a.per_decade)
     out = a.out
     try:
@@ -1003,6 +1030,29 @@ def main(argv=None) -> int:
         from gma.usererror import os_error_message
         print(os_error_message(exc), file=sys.stderr)
         return 1
+    opened = _open_results(out, grid)
+    if opened is None:
+        return 1
+    state_rows, jam_rows, done = opened
+    code = _run_missing(a, out, grid, state_rows, jam_rows, done)
+    if code:
+        return code
+    return _write_analysis(a, out, grid)
+
+
+def _check_arguments(ap, a) -> None:
+    if not (0 < a.dphi_min < a.dphi_max <= 0.2):
+        ap.error(f"--dphi-min {a.dphi_min} / --dphi-max {a.dphi_max}: need 0 < min < max <= 0.2")
+    if a.per_decade < 1:
+        ap.error(f"--per-decade {a.per_decade}: at least 1")
+    if not (0.66 <= a.phi_start <= 0.9):
+        ap.error(f"--phi-start {a.phi_start}: between 0.66 (above random close packing) and 0.9")
+
+
+def _open_results(out: Path, grid):
+    """(state rows, jamming rows, complete (N, seed)) of the directory, with the incomplete
+    runs dropped from its CSVs; None (the problem printed) if it holds another command's
+    files or another dphi grid."""
     states_csv, jam_csv = out / "states.csv", out / "jamming.csv"
     try:
         state_rows, jam_rows = read_csv(states_csv), read_csv(jam_csv)
@@ -1012,7 +1062,7 @@ def main(argv=None) -> int:
     except (KeyError, ValueError) as exc:
         print(f"{out}: states.csv or jamming.csv is not one this command wrote ({exc}); "
               f"move it away or use another --out", file=sys.stderr)
-        return 1
+        return None
     grid_file = out / "grid.json"
     if grid_file.exists():
         try:
@@ -1020,7 +1070,7 @@ def main(argv=None) -> int:
         except (ValueError, KeyError, TypeError) as exc:
             print(f"{grid_file}: not readable ({exc}); move it away or use another --out",
                   file=sys.stderr)
-            return 1
+            return None
         if len(old) != len(grid) or not np.allclose(old, grid, rtol=1e-9):
             foreign = [float(old[0]), float(old[-1]), len(old)]
     elif foreign:
@@ -1030,7 +1080,7 @@ def main(argv=None) -> int:
         print(f"{out}: made with another dphi grid ({foreign[0]:.3g} .. {foreign[1]:.3g}); run "
               f"with the same --dphi-min/--dphi-max/--per-decade or use another --out",
               file=sys.stderr)
-        return 1
+        return None
     grid_file.write_text(json.dumps({"dphi": [float(g) for g in grid]}) + "\n")
     done = complete_runs(jam_rows, state_rows, grid)
     # keep only complete runs: an interrupted (N, seed) is redone from its start
@@ -1040,6 +1090,14 @@ def main(argv=None) -> int:
         jam_rows = [r for r in jam_rows if keep(r)]
         write_csv(states_csv, state_rows, STATE_COLUMNS)
         write_csv(jam_csv, jam_rows, JAMMING_COLUMNS)
+    return state_rows, jam_rows, done
+
+
+def _run_missing(a, out: Path, grid, state_rows, jam_rows, done) -> int:
+    """Every (N, seed) asked for and not complete, with progress lines; 1 if one fails."""
+    from gma.progress import format_duration
+
+    states_csv, jam_csv = out / "states.csv", out / "jamming.csv"
     todo = [(n, s) for n in a.sizes for s in a.seeds if (n, s) not in done]
     for n, s in sorted(done):
         if n in a.sizes and s in a.seeds:
@@ -1088,6 +1146,13 @@ def main(argv=None) -> int:
             print(f"N = {n}, seed {s}: {exc}", file=sys.stderr)
             return 1
         done_seconds.setdefault(n, []).append(time.perf_counter() - t_seed)
+    return 0
+
+
+def _write_analysis(a, out: Path, grid) -> int:
+    """exponents.csv, commands.txt, summary.md and the figure over every complete (N, seed)
+    of the directory."""
+    states_csv, jam_csv = out / "states.csv", out / "jamming.csv"
     # the analysis covers every complete (N, seed) in the directory (several invocations
     # may have filled it, e.g. more seeds at the small sizes): commands.txt lists them
     state_rows, jam_rows = read_csv(states_csv), read_csv(jam_csv)
