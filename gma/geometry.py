@@ -88,14 +88,13 @@ def wall_stress(forces_on_walls: np.ndarray, contact_points: np.ndarray, vol: fl
     return 0.5 * (s + s.T)
 
 
-def virial_stress(fn, branch, normal, vol: float) -> np.ndarray:
+def virial_stress(fn, distance, normal, vol: float) -> np.ndarray:
     """Contact virial stress (3, 3) Pa, compression positive: (1 / V) sum fn d n (x) n over
-    sphere-sphere contacts (fn the normal force magnitude, branch = d n the centre-to-centre
-    vector, n the unit normal): the stress of a periodic cell, which has no walls to measure
-    it on."""
-    d = np.linalg.norm(np.asarray(branch, dtype=float).reshape(-1, 3), axis=1)
+    sphere-sphere contacts (fn the normal force magnitude, d the centre distance, n the unit
+    normal): the stress of a periodic cell, which has no walls to measure it on."""
     u = np.asarray(normal, dtype=float).reshape(-1, 3)
-    return np.einsum("m,ma,mb->ab", np.asarray(fn, dtype=float) * d, u, u) / float(vol)
+    return np.einsum("m,ma,mb->ab", np.asarray(fn, dtype=float) * np.asarray(distance, dtype=float),
+                     u, u) / float(vol)
 
 
 def contact_statistics(id1, id2, n_particles: int) -> dict:

@@ -257,7 +257,7 @@ def measure_periodic(positions, radius, A, c, raw, net_forces, n_h) -> tuple[dic
     kn = 1.5 * kno * np.sqrt(g)
     energy = float((0.4 * kno * g * g * np.sqrt(g)).sum())
     vol = geometry.volume(A)
-    sigma = geometry.virial_stress(fn, branch, normal, vol)
+    sigma = geometry.virial_stress(fn, np.linalg.norm(branch, axis=1), normal, vol)
     stats = geometry.contact_statistics(id1, id2, n)
     points, normals = geometry.walls(A, c)
     quantities = {"energy_pp": energy, "energy_pw": 0.0, "energy": energy, "sigma": sigma,

@@ -323,8 +323,7 @@ def energy_gradient(x, H, radii, n_h: float, pairs: Pairs | None = None):
 
 def stress(c: Contacts, n_h: float, volume: float) -> np.ndarray:
     """Virial stress (3, 3) Pa, compression positive: (1 / V) sum f l (x) l / d."""
-    f = contact_forces(c, n_h)
-    return np.einsum("m,ma,mb->ab", f * c.d, c.u, c.u) / float(volume)
+    return geometry.virial_stress(contact_forces(c, n_h), c.d, c.u, volume)
 
 
 def stress_voigt(sigma) -> np.ndarray:
