@@ -335,12 +335,12 @@ def render_kept_runs(paths: list[Path], root: Path) -> str:
             parts = (f"compaction {fmt(t.get('compaction_s'))}, probe relaxations "
                      f"{fmt(t.get('probes_relax_s'))}, tangents {fmt(t.get('tangent_s'))}")
             dem, rate = "", ""
-        sessions = t.get("invocations") or 1 + len(d.get("resumes") or [])
+        invocations = t.get("invocations") or 1 + len(d.get("resumes") or [])
         body.append([meta.parent.parent.name, d.get("engine", meta.parent.name),
                      d.get("created", ""), d.get("finished", "not recorded"), str(steps),
                      str(points), fmt(total), f"{total / 60:.1f}" if total == total else "",
                      parts, dem, rate, str(t.get("threads", d.get("threads", ""))),
-                     str(sessions)])
+                     str(invocations)])
     dates = sorted(dates)
     span = f"{dates[0]} to {dates[-1]}" if dates else "undated"
     return (f"Source `reference/*/*/meta.json` (the `timings` of the kept records, with the "
@@ -348,7 +348,7 @@ def render_kept_runs(paths: list[Path], root: Path) -> str:
             f"records' `created` and `finished`); load not recorded in the records.\n\n"
             + table(["run", "engine", "started", "finished", "steps", "probe points",
                      "seconds", "minutes", "of which, s", "DEM steps", "DEM steps/s",
-                     "threads", "sessions"], body))
+                     "threads", "invocations"], body))
 
 
 SECTIONS = (

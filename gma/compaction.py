@@ -211,7 +211,7 @@ class CompactionOptions:
 
 
 @dataclass
-class _Session:
+class _Invocation:
     """Time and work of this invocation, for the progress lines and meta.json."""
     start: float = field(default_factory=time.perf_counter)
     relax_s: float = 0.0
@@ -254,7 +254,7 @@ class _Run:
         self.log = options.log
         self.path = loading_path(scene)
         self.probe_index = {s: j for j, s in enumerate(self.path.probe_steps)}
-        self.session = _Session()
+        self.invocation = _Invocation()
 
     # --- start ---
 
@@ -320,7 +320,7 @@ class _Run:
             relaxed = self.engine.relax(where, recorded, self.log)
         except Divergence as exc:
             raise type(exc)(f"{exc}; the record is intact up to step {k - 1}") from exc
-        self.session.relax_s += time.perf_counter() - t_step
+        self.invocation.relax_s += time.perf_counter() - t_step
         ck = self._checkpoint(k)
         self.engine.save_checkpoint(ck, k, eps)
         point = None
@@ -335,8 +335,8 @@ class _Run:
             except Divergence as exc:
                 raise type(exc)(f"{exc}; the record is intact up to step {k - 1}") from exc
             probe_s = time.perf_counter() - t_probe
-            self.session.probes_s += probe_s
-            self.session.points_done += 1
+            self.invocation.probes_s += probe_s
+            self.invocation.points_done += 1
         if recorded:
             self.writer.write_contacts(k, {**relaxed.contacts, "eps33": eps, "step": k,
                                            **(point.contacts if point else {})})
@@ -346,8 +346,8 @@ class _Run:
             old = self._checkpoint(k - 1)
             if old.exists():
                 old.unlink()
-        self.session.steps_done += 1
-        self.session.add_counters(self.engine.counters())
+        self.invocation.steps_done += 1
+        self.invocation.add_counters(self.engine.counters())
         self.writer.write_meta(timings=self._timings())
         self._progress(k, eps, relaxed, seconds, point)
 
@@ -374,7 +374,7 @@ class _Run:
 
     def _timings(self) -> dict:
         """meta.json's timings: this invocation's added to those of the ones before."""
-        prior, s = self.prior_timings, self.session
+        prior, s = self.prior_timings, self.invocation
         out = {"seconds_total": prior.get("seconds_total", 0.0)
                + time.perf_counter() - s.start,
                "seconds_relax": prior.get("seconds_relax", 0.0) + s.relax_s,
@@ -387,7 +387,7 @@ class _Run:
 
     def _progress(self, k: int, eps: float, relaxed: Relaxed, seconds: float,
                   point: ProbePoint | None) -> None:
-        q, s = relaxed.quantities, self.session
+        q, s = relaxed.quantities, self.invocation
         last = len(self.path.eps33) - 1
         points_left = sum(1 for p in self.path.probe_steps if p > k)
         left = ((last - k) * s.relax_s / s.steps_done
@@ -411,12 +411,12 @@ class _Run:
 
     def _finish(self) -> None:
         timings = self._timings()
-        timings["seconds_last_session"] = time.perf_counter() - self.session.start
+        timings["seconds_last_invocation"] = time.perf_counter() - self.invocation.start
         extra = dict(self.engine.final_meta(self.writer.committed_rows(), timings))
         timings.update(extra.pop("timings", {}))
         self.writer.write_meta(timings=timings, finished=time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                                **extra)
         record.atomic_write_bytes(self.out / "complete", b"")
         self.log(f"{self.engine.name}: {self.scene.name} complete "
-                 f"({format_duration(timings['seconds_last_session'])} this session, "
+                 f"({format_duration(timings['seconds_last_invocation'])} this invocation, "
                  f"{len(self.path.eps33)} steps); record in {self.out}")
