@@ -459,24 +459,31 @@ def choose(summary) -> dict:
     """The choice: among the settings with three or more repeats on every state where all of
     them were measured (the common states), whose repeats all converged and ended within 1e-3
     of the best minimum (increments) and 1e-2 of the probe's C, the lowest sum over the common
-    states of the median CPU seconds to the stop rule (if none qualifies, the lowest sum)."""
+    states of the median CPU seconds to the stop rule.  Past jamming every run may end in a
+    basin above the best minimum; if none qualifies, the settings whose repeats all reached
+    within 1e-2 of the minimum of their own basin on every common state (they converge, only
+    elsewhere) compete instead, and only if none does, all of them."""
     full = summary[summary["repeats"] >= 3]
     if full.empty:
         full = summary
     names = list(dict.fromkeys(full["setting"]))
     common = [st for st, g in full.groupby("state", sort=False) if set(names) <= set(g["setting"])]
-    tot, ok = {}, {}
+    tot, ok, own = {}, {}, {}
     for name in names:
         g = full[(full["setting"] == name) & full["state"].isin(common)]
         tot[name] = float(g["stop_cpu_s_median"].sum())
         lim = np.where(g["state"].str.startswith("probe"), 1e-2, 1e-3)
         ok[name] = bool((g["converged"] == g["repeats"]).all()
                         and (g["stop_err_max"].astype(float).values <= lim).all())
+        own[name] = bool((g["own_steps_0.01_n"] == g["repeats"]).all())
     good = {k: v for k, v in tot.items() if ok[k]}
-    pool = good or tot
+    own_good = {k: v for k, v in tot.items() if own[k]}
+    pool = good or own_good or tot
     best = min(pool, key=pool.get) if pool else ""
     return {"setting": best, "total_stop_cpu_s": pool.get(best, math.nan), "states": common,
-            "all_within_bounds": bool(good), "totals": tot, "within_bounds": ok}
+            "all_within_bounds": bool(good), "totals": tot, "within_bounds": ok,
+            "own_basin": own, "rule": "best minimum" if good else
+            ("own basin" if own_good else "none converged")}
 
 
 def _fmt(v, kind="g"):
@@ -543,12 +550,18 @@ def markdown(summary, win, choice, grid_name, load: str) -> str:
         lines.append(f"| {w['state']} | {w['quantity']} | {w['winner']} | {_fmt(w['median'], kind)} "
                      f"[{_fmt(w['min'], kind)}-{_fmt(w['max'], kind)}] | {w['runner_up']} "
                      f"({_fmt(w['runner_up_median'], kind)}) |")
+    def _mark(k):
+        if choice["within_bounds"][k]:
+            return ""
+        return " (out of bounds)" if choice["own_basin"][k] else " (out of bounds, own basin not reached)"
+
     lines += ["", f"Choice (the lowest sum over the states {', '.join(choice['states'])} of the "
               f"median CPU seconds to the stop rule, among the settings with three repeats there "
               f"whose repeats all converged and ended within 1e-3 of the best minimum, 1e-2 of "
-              f"the probe's C): **{choice['setting']}**"
+              f"the probe's C; if none does, among those whose repeats all came within 1e-2 of "
+              f"their own basin's minimum; chosen by: {choice['rule']}): **{choice['setting']}**"
               f" ({_fmt(choice['total_stop_cpu_s'], 's')} CPU s summed; totals: "
-              + ", ".join(f"{k} {_fmt(v, 's')}{'' if choice['within_bounds'][k] else ' (out of bounds)'}"
+              + ", ".join(f"{k} {_fmt(v, 's')}{_mark(k)}"
                           for k, v in sorted(choice["totals"].items(), key=lambda kv: kv[1]))
               + ").", ""]
     if load:
