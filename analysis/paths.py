@@ -260,14 +260,13 @@ def write_study(scene: str, ratios, containers, sizes=(), runs="runs", out="repo
     name = f"{base.name}-paths" + ("" if engine == "pma" else f"-{engine}")
     odir = Path(out) / name
     odir.mkdir(parents=True, exist_ok=True)
-    every, missing = _member_tables(base, ratios, containers, sizes, runs, engine, seeds)
+    every, absent = _member_tables(base, ratios, containers, sizes, runs, engine, seeds)
+    missing = [f"{mname}: {why}" for mname, _, why in absent]
     seed0 = base.particles.seed
     found = {k[:3]: t for k, t in every.items() if k[3] == seed0}
     lines = [f"# Beyond the die: {scene} on {len(set(k[0] for k in found))} strain paths, "
              f"{', '.join(sorted(set(k[1] for k in found)))} ({engine})", ""]
-    if missing:
-        lines += ["Members without a record (run `make paths SCENE=" + scene + "`):", ""]
-        lines += [f"- {m}" for m in missing] + [""]
+    lines += _missing_lines(base, absent, engine)
     N0 = base.particles.count
     res = {"md": odir / "paths.md", "missing": missing}
     lines += _paths_lines(found, N0)
@@ -288,8 +287,8 @@ def write_study(scene: str, ratios, containers, sizes=(), runs="runs", out="repo
 
 
 def _member_tables(base, ratios, containers, sizes, runs, engine, seeds=()):
-    """({(lateral ratio, container, sphere count, seed): PathTable}, [the members without
-    one])."""
+    """({(lateral ratio, container, sphere count, seed): PathTable}, [(name, scene, why) of
+    the members without one])."""
     from gma import paths as paths_mod
     found, missing = {}, []
     for mname, sc in paths_mod.members(base, ratios, containers, sizes, None, seeds):
@@ -298,8 +297,32 @@ def _member_tables(base, ratios, containers, sizes, runs, engine, seeds=()):
         try:
             found[key] = path_table(Path(runs) / mname / engine, engine, mname)
         except PathDataError as exc:
-            missing.append(f"{mname}: {exc}")
+            missing.append((mname, sc, str(exc)))
     return found, missing
+
+
+def _missing_lines(base, absent, engine: str) -> list:
+    """The report's list of the members without a record: the base seed's one by one (with
+    why), the other seeds' grouped by sphere count (a seed study run at some sizes only
+    leaves whole groups), each group with the command that runs exactly it."""
+    if not absent:
+        return []
+    seed0 = base.particles.seed
+    own = [(m, why) for m, sc, why in absent if sc.particles.seed == seed0]
+    groups: dict = {}
+    for _, sc, _ in absent:
+        if sc.particles.seed != seed0:
+            groups.setdefault(sc.particles.count, set()).add(sc.particles.seed)
+    lines = [f"Members without a record ({len(absent)}; `make paths SCENE={base.name}` "
+             f"runs them):", ""]
+    lines += [f"- {m}: {why}" for m, why in own]
+    flag = "" if engine == "pma" else f" --engine {engine}"
+    for n, seeds in sorted(groups.items()):
+        listed = " ".join(str(s) for s in sorted(seeds))
+        lines.append(f"- the die's walls/periodic pair at {n:,} spheres, seeds {listed}: "
+                     f"`python -m gma.paths {base.name} --ratios 0 --sizes \"{n}\" "
+                     f"--seeds \"{listed}\"{flag}`")
+    return lines + [""]
 
 
 def _paths_lines(found: dict, count: int) -> list:

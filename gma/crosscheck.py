@@ -40,54 +40,47 @@ def _scene_of(run_dir: Path):
 
 
 def tangent_of_state(contacts_path, scene) -> dict:
-    """Exact tangents of one recorded state: at the record and after a gma.pma relaxation."""
-    from gma.pma import driver
-    from gma.pma.kernel import Law
-    from gma.pma.system import System
-
-    with np.load(contacts_path, allow_pickle=False) as z:
-        data = {k: z[k] for k in z.files}
-    if "cell" in data:
-        return _periodic_tangent_of_state(data, scene)
-    law = Law.from_scene(scene)
-    wp, wn = np.asarray(data["wall_points"], float), np.asarray(data["wall_normals"], float)
-    system = System(np.asarray(data["radii"], float), law, wp, wn, wp.mean(axis=0))
-    x0 = np.asarray(data["positions"], float)
-    V = float(data["volume"])
-    m0 = system.measure(x0, V)
-    t0 = system.tangent(x0, V)
-    r = driver.relax_increment(system, x0, scene)
-    x1 = r.x.reshape(-1, 3)
-    m1 = system.measure(x1, V)
-    t1 = system.tangent(x1, V)
-    return {"at_record": t0.hessian, "relaxed": t1.hessian, "energy_record": m0["energy"],
-            "energy_relaxed": m1["energy"], "converged": bool(r.converged),
-            "flags": ";".join(dict.fromkeys(list(t0.flags) + list(t1.flags))),
-            "max_move": float(np.max(np.linalg.norm(x1 - x0, axis=1)))}
-
-
-def _periodic_tangent_of_state(data: dict, scene) -> dict:
-    """tangent_of_state of a periodic cell's state (the contacts file has ``cell``): the cell
-    tangent of gma.pma.periodic at the record and after gma.pma relaxes it in that cell."""
+    """Exact tangents of one recorded state: at the record and after a gma.pma relaxation
+    (between the record's walls, or in its periodic cell when the contacts file has
+    ``cell``)."""
     from gma import geometry
     from gma.pma import driver
     from gma.pma.kernel import Law
-    from gma.pma.periodic import PeriodicSystem
 
+    with np.load(contacts_path, allow_pickle=False) as z:
+        data = {k: z[k] for k in z.files}
     law = Law.from_scene(scene)
-    system = PeriodicSystem(np.asarray(data["radii"], float), law.n_pp,
-                            np.asarray(data["cell"], float))
-    x0 = np.asarray(data["positions"], float)
-    m0 = system.measure(x0)
-    t0 = system.tangent(x0)
+    radii = np.asarray(data["radii"], float)
+    if "cell" in data:
+        from gma.pma.periodic import PeriodicSystem
+        system = PeriodicSystem(radii, law.n_pp, np.asarray(data["cell"], float))
+
+        def measure(x):
+            return system.measure(x)
+
+        def tangent(x):
+            t = system.tangent(x)
+            return t.C, t.flags
+    else:
+        from gma.pma.system import System
+        wp, wn = np.asarray(data["wall_points"], float), np.asarray(data["wall_normals"], float)
+        system = System(radii, law, wp, wn, wp.mean(axis=0))
+        V = float(data["volume"])
+
+        def measure(x):
+            return system.measure(x, V)
+
+        def tangent(x):
+            t = system.tangent(x, V)
+            return t.hessian, t.flags
     floor = geometry.unjammed_energy_floor(system.n, law.n_pp, system.radius)
+    x0 = np.asarray(data["positions"], float)
     r = system.relax(x0, scene.pma.tolerance, driver.increment_options(scene, floor))
     x1 = r.x.reshape(-1, 3)
-    m1 = system.measure(x1)
-    t1 = system.tangent(x1)
-    return {"at_record": t0.C, "relaxed": t1.C, "energy_record": m0["energy"],
-            "energy_relaxed": m1["energy"], "converged": bool(r.converged),
-            "flags": ";".join(dict.fromkeys(list(t0.flags) + list(t1.flags))),
+    (C0, flags0), (C1, flags1) = tangent(x0), tangent(x1)
+    return {"at_record": C0, "relaxed": C1, "energy_record": measure(x0)["energy"],
+            "energy_relaxed": measure(x1)["energy"], "converged": bool(r.converged),
+            "flags": ";".join(dict.fromkeys(list(flags0) + list(flags1))),
             "max_move": float(np.max(np.linalg.norm(x1 - x0, axis=1)))}
 
 

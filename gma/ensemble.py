@@ -86,13 +86,12 @@ def run_member(d: Path, sc, engine="pma", executor=None, log=print, yade_args=()
             driver.compact(sc, pk, out, log=lambda line, _n=name: log(f"  {_n}: {line}"),
                            executor=executor)
         else:
-            from gma.yade_process import COMPACT, yade_command
+            from gma.yade_process import COMPACT, run_logged, yade_command
             cmd = yade_command(COMPACT, ["--scene", sp, "--packing", pk, "--out", out,
                                          "--threads", 1, *yade_args], threads=1)
-            r = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
-            if r.returncode != 0:
-                raise RuntimeError(f"{name}: yade compact failed ({r.returncode}): "
-                                   f"{r.stdout[-1500:]}{r.stderr[-1500:]}")
+            code, tail = run_logged(cmd, lambda line, _n=name: log(f"  {_n}: {line}"))
+            if code != 0:
+                raise RuntimeError(f"{name}: yade compact failed ({code}): {tail[-3000:]}")
     fit = out / "fit.csv"
     if not fit.exists() or fit.stat().st_mtime < (out / "complete").stat().st_mtime:
         r = subprocess.run([sys.executable, "-m", "gma", "fit", str(out)], cwd=REPO,

@@ -211,31 +211,45 @@ def load_checkpoint(path: Path) -> np.ndarray:
 # checks
 
 def check_state(system: System, x, where: str) -> None:
-    """Raise DivergenceError if x (N, 3) is not a sane state of the system."""
+    """Raise DivergenceError if x (N, 3) is not a sane state of the walled system."""
     x = np.asarray(x).reshape(-1, 3)
-    if not np.all(np.isfinite(x)):
-        bad = int(np.nonzero(~np.all(np.isfinite(x), axis=1))[0][0])
-        raise DivergenceError(f"{where}: position of particle {bad} is not finite (NaN/inf)")
+    check_positions_finite(x, where)
     dist = kernel.wall_distances(x, system.wall_points, system.wall_normals)
     if np.any(dist < 0):
         p, w = np.unravel_index(int(np.argmin(dist)), dist.shape)
         raise DivergenceError(f"{where}: particle {p} left the box through wall {w} "
                               f"(centre {-dist[p, w] / system.radius:.3f} R beyond the plane)")
     c = system.contacts(x)
-    E = sum(kernel.energies(c, system.law))
-    if not np.isfinite(E):
-        raise DivergenceError(f"{where}: the energy is not finite")
     gmax = float(np.max(c.g, initial=0.0))
     hmax = float(np.max(c.h, initial=0.0))
-    if max(gmax, hmax) > MAX_OVERLAP * system.radius:
-        if gmax >= hmax:
-            k = int(np.argmax(c.g))
-            what = f"particles {c.i[k]} and {c.j[k]}"
-        else:
-            k = int(np.argmax(c.h))
-            what = f"particle {c.wp[k]} and wall {c.ww[k]}"
-        raise DivergenceError(f"{where}: overlap {max(gmax, hmax) / system.radius:.3f} R between "
-                              f"{what} exceeds the limit {MAX_OVERLAP} R of the Hertz law here")
+    if gmax >= hmax:
+        k = int(np.argmax(c.g)) if len(c.g) else 0
+        what = f"particles {c.i[k]} and {c.j[k]}" if len(c.g) else ""
+    else:
+        k = int(np.argmax(c.h))
+        what = f"particle {c.wp[k]} and wall {c.ww[k]}"
+    check_energy_and_overlap(sum(kernel.energies(c, system.law)), max(gmax, hmax),
+                             system.radius, where, what)
+
+
+def check_positions_finite(x, where: str) -> None:
+    """Raise DivergenceError naming the first particle of x (N, 3) with a NaN or inf."""
+    bad = ~np.all(np.isfinite(x), axis=1)
+    if np.any(bad):
+        raise DivergenceError(f"{where}: position of particle {int(np.nonzero(bad)[0][0])} "
+                              f"is not finite (NaN/inf)")
+
+
+def check_energy_and_overlap(energy: float, max_overlap: float, radius: float, where: str,
+                             between: str) -> None:
+    """Raise DivergenceError if the energy is not finite or the largest overlap (``between``
+    the bodies named) is beyond what the Hertz law is used for (MAX_OVERLAP R): the same
+    test in both containers."""
+    if not np.isfinite(energy):
+        raise DivergenceError(f"{where}: the energy is not finite")
+    if max_overlap > MAX_OVERLAP * radius:
+        raise DivergenceError(f"{where}: overlap {max_overlap / radius:.3f} R between "
+                              f"{between} exceeds the limit {MAX_OVERLAP} R of the Hertz law here")
 
 
 # --------------------------------------------------------------------------
@@ -312,15 +326,25 @@ def _relax_one(system, A, c, x_eq, keys0, step, scene, name, unit, sign, factor,
     epp, epw = kernel.energies(cc, system.law)
     state = geometry.classify_state(epp + epw, system.n, system.law.n_pp, system.radius,
                                     r.residual, scene.pma.tolerance)
+    return probe_row(step, name, sign, de, energies=(epp, epw), residual=r.residual,
+                     iterations=r.iterations, state=state, volume=geometry.volume(A2),
+                     magnitude=h, seconds=time.perf_counter() - t0,
+                     contacts_changed=int(len(np.setxor1d(keys0, contact_keys(cc)))))
+
+
+def probe_row(step: int, name: str, sign: int, de, *, energies, residual, iterations, state,
+              volume, magnitude, seconds, contacts_changed) -> dict:
+    """The probes.csv row of one probe relaxation, in either container: the strain ``de`` of
+    the probe, the relaxed state's (E_pp, E_pw) ``energies``, residual, iterations and state
+    (flagged, like YADE's rows, when it is not 'jammed': unjammed, not_converged)."""
+    epp, epw = energies
     return {"step": step, "probe": name, "sign": sign,
             **dict(zip(STRAIN_COLUMNS, de)),
-            "energy": epp + epw, "residual": r.residual, "iterations": r.iterations,
-            "seconds": time.perf_counter() - t0,
-            # like YADE's: the state when it is not 'jammed' (unjammed, not_converged)
+            "energy": epp + epw, "residual": residual, "iterations": iterations,
+            "seconds": seconds,
             "flag": "" if state == geometry.STATE_JAMMED else state,
-            "energy_pp": epp, "energy_pw": epw, "volume": geometry.volume(A2),
-            "magnitude": h,
-            "contacts_changed": int(len(np.setxor1d(keys0, contact_keys(cc))))}
+            "energy_pp": epp, "energy_pw": epw, "volume": volume,
+            "magnitude": magnitude, "contacts_changed": contacts_changed}
 
 
 # Worker-side cache of probe_task: the System, its equilibrium factor and contact keys of the

@@ -30,7 +30,7 @@ import numpy as np
 
 from gma import geometry, hertz
 from gma.compaction import Box, ProbePoint, Relaxed
-from gma.conventions import PROBE_SETS, STRAIN_COLUMNS, effects_of, probe_signs, strain_tensor
+from gma.conventions import PROBE_SETS, effects_of, probe_signs, strain_tensor
 from gma.pma import driver, kernel, minimize
 from gma.pma.engine import PmaEngine
 from gma.pma.periodic import COMPILED, PeriodicSystem
@@ -112,11 +112,13 @@ class PmaPeriodicEngine(PmaEngine):
         r = self.system.relax(self.x, self.scene.pma.tolerance,
                               driver.increment_options(self.scene, self._floor()))
         self.x = r.x.reshape(-1, 3)
+        driver.check_positions_finite(self.x, where)
         relaxed, m = self._measure()
-        if not np.isfinite(m["energy"]) or m["max_overlap"] > driver.MAX_OVERLAP * self.system.radius:
-            raise driver.DivergenceError(
-                f"{where}: the relaxation diverged (energy {m['energy']:.3e} J, largest "
-                f"overlap {m['max_overlap'] / self.system.radius:.3f} R)")
+        c = m["contacts"]
+        k = int(np.argmax(c["overlap"])) if len(c["overlap"]) else 0
+        driver.check_energy_and_overlap(
+            m["energy"], m["max_overlap"], self.system.radius, where,
+            f"particles {c['id1'][k]} and {c['id2'][k]}" if len(c["overlap"]) else "")
         relaxed.iterations = r.iterations
         self.last = (r, m, relaxed.state)
         return relaxed
@@ -192,13 +194,11 @@ class PmaPeriodicEngine(PmaEngine):
         mr = system.measure(r.x)
         state = geometry.classify_state(mr["energy"], system.n, self.law.n_pp, system.radius,
                                         mr["residual"], scene.pma.tolerance)
-        return {"step": step, "probe": name, "sign": sign, **dict(zip(STRAIN_COLUMNS, de)),
-                "energy": mr["energy"], "residual": mr["residual"], "iterations": r.iterations,
-                "seconds": time.perf_counter() - t0,
-                "flag": "" if state == geometry.STATE_JAMMED else state,
-                "energy_pp": mr["energy"], "energy_pw": 0.0, "volume": geometry.volume(A2),
-                "magnitude": h,
-                "contacts_changed": len(keys0 ^ _pair_keys(system.contacts(r.x)))}
+        return driver.probe_row(step, name, sign, de, energies=(mr["energy"], 0.0),
+                                residual=mr["residual"], iterations=r.iterations, state=state,
+                                volume=geometry.volume(A2), magnitude=h,
+                                seconds=time.perf_counter() - t0,
+                                contacts_changed=len(keys0 ^ _pair_keys(system.contacts(r.x))))
 
 
 def _pair_keys(c) -> set:
