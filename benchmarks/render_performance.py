@@ -23,6 +23,7 @@ time) and the machine's load where the file records it.  The sections (SECTIONS)
     study             reports/*/study.csv              make study   what accuracy costs
     yade-settings     reports/*/yade_settings_summary.csv
                                    make study SCENE=paper10 STUDY=yade-settings
+    paths-runs        runs/*-r*-*/*/meta.json          make paths   the paths members' cost
     kept-runs         reference/*/*/meta.json          make compact, make reference
 
 A source that does not exist is named on stderr with the make target that writes it; the
@@ -351,6 +352,54 @@ def render_kept_runs(paths: list[Path], root: Path) -> str:
                      "threads", "invocations"], body))
 
 
+# a member of gma.paths at the base scene's size and seed: <scene>-r<ratio>-<container>
+PATH_MEMBER = re.compile(r"^(?P<scene>[\w]+)-r(?P<ratio>-?[\d.]+)-(?P<container>walls|periodic)$")
+
+
+def render_paths_runs(paths: list[Path], root: Path) -> str:
+    """The members of ``make paths`` (every ratio in every container at the base size and
+    seed), per engine: the seconds of each record and their sum, and the wall time from the
+    first record's start to the last one's end (members may run side by side)."""
+    rows, per = [], {}
+    for meta in paths:
+        m = PATH_MEMBER.match(meta.parent.parent.name)
+        if not m:
+            continue
+        d = json.loads(meta.read_text())
+        engine = d.get("engine", meta.parent.name)
+        total = num(d.get("timings", {}).get("seconds_total", d.get("timings", {}).get("total_s")))
+        steps, points = _steps(meta)
+        rows.append((m["scene"], engine, float(m["ratio"]), m["container"], steps, points,
+                     total, d.get("created", ""), d.get("finished", "")))
+    if not rows:
+        return f"{MISSING} no `<scene>-r<ratio>-<container>` member records here.\n"
+    body = []
+    for scene, engine, ratio, container, steps, points, total, started, finished in sorted(rows):
+        body.append([scene, engine, f"{ratio:g}", container, str(steps), str(points),
+                     fmt(total), f"{total / 60:.1f}", started, finished or "not recorded"])
+        g = per.setdefault((scene, engine), {"n": 0, "s": 0.0, "t": []})
+        g["n"] += 1
+        g["s"] += total
+        g["t"] += [x for x in (started, finished) if x]
+    sums = []
+    for (scene, engine), g in sorted(per.items()):
+        t = sorted(g["t"])
+        wall = ""
+        if len(t) >= 2:
+            span = (dt.datetime.fromisoformat(t[-1]) - dt.datetime.fromisoformat(t[0]))
+            wall = f"{span.total_seconds() / 60:.1f}"
+        sums.append([scene, engine, str(g["n"]), fmt(g["s"]), f"{g['s'] / 60:.1f}", wall])
+    return ("Source `runs/*-r*-*/*/meta.json` (the `timings` of the records of `make paths`, "
+            "members at the base scene's size and seed), measured on this machine as the "
+            "records' `created` and `finished` say; load not recorded in the records.\n\n"
+            + table(["scene", "engine", "r", "container", "steps", "probe points", "seconds",
+                     "minutes", "started", "finished"], body)
+            + "\n\nPer engine: the members' seconds summed, and the wall time from the first "
+              "start to the last end (members run side by side where they overlap).\n\n"
+            + table(["scene", "engine", "members", "seconds, summed", "minutes, summed",
+                     "wall minutes"], sums))
+
+
 SECTIONS = (
     Section("bench-pma", "runs/bench/bench.csv", "make bench", render_bench_pma),
     Section("bench-parallel", "runs/bench/bench.csv", "make bench", render_bench_parallel),
@@ -361,6 +410,8 @@ SECTIONS = (
     Section("study", "reports/*/study.csv", "make study SCENE=small", render_study),
     Section("yade-settings", "reports/*/yade_settings_summary.csv",
             "make study SCENE=paper10 STUDY=yade-settings", render_yade_settings),
+    Section("paths-runs", "runs/*-r*-*/*/meta.json", "make paths SCENE=small ENGINE=<engine>",
+            render_paths_runs),
     Section("kept-runs", "reference/*/*/meta.json",
             "make compact SCENE=<scene> ENGINE=<engine>, then make reference SCENE=<scene>",
             render_kept_runs),

@@ -112,11 +112,25 @@ def make_root(root: Path, stamped: bool = True) -> Path:
                     "total_s": 2806.7}}))
     write_csv(pma / "steps.csv", [{"step": k, "probe_point": "True" if k == 3 else "False"}
                                   for k in range(4)])
+    # two members of make paths side by side, and a seed member the table leaves out
+    for member, engine, start, end, seconds in (
+            ("small-r0-walls", "yade", "2026-03-05T10:00:00+0000", "2026-03-05T10:20:00+0000",
+             1200.0),
+            ("small-r1-periodic", "yade", "2026-03-05T10:05:00+0000",
+             "2026-03-05T10:35:00+0000", 1800.0),
+            ("small-r0-walls-seed2", "pma", "2026-03-05T11:00:00+0000",
+             "2026-03-05T11:01:00+0000", 60.0)):
+        d = root / "runs" / member / engine
+        d.mkdir(parents=True)
+        (d / "meta.json").write_text(json.dumps({
+            "engine": engine, "created": start, "finished": end,
+            "timings": {"seconds_total": seconds}}))
+        write_csv(d / "steps.csv", [{"step": k, "probe_point": int(k == 1)} for k in range(3)])
     return root
 
 
 def page(names=("bench-pma", "bench-parallel", "bench-growth", "bench-yade",
-                "yade-paper-rate", "study", "yade-settings", "kept-runs"),
+                "yade-paper-rate", "study", "yade-settings", "paths-runs", "kept-runs"),
          stale: str = "| stale | table |\n| --- | --- |\n| 1 | 2 |\n") -> str:
     parts = [HEAD]
     for i, n in enumerate(names):
@@ -145,7 +159,7 @@ def test_the_sections_are_replaced_and_the_text_around_them_kept_byte_for_byte(t
     new, messages = rp.render(text, root, warn=lambda line: None)
     assert messages == []
     assert outside(new) == outside(text)
-    assert new.startswith(HEAD) and new.endswith(TAIL) and new.count(MIDDLE) == 7
+    assert new.startswith(HEAD) and new.endswith(TAIL) and new.count(MIDDLE) == 8
     assert "stale" not in new
     got = sections(new)
     assert set(got) == set(rp.BY_NAME)
@@ -171,6 +185,11 @@ def test_the_sections_are_replaced_and_the_text_around_them_kept_byte_for_byte(t
     assert "| yade | scheme | one-sided | recommended | 5.4 | 2.2e-03 | 5.7e-03 |" in body
     assert "| stop_steps_median |" in got["yade-settings"][1] and "4,321" in got["yade-settings"][1]
     assert "stop_steps_min" not in got["yade-settings"][1]
+    src, body = got["paths-runs"]
+    assert "| small | yade | 0 | walls | 3 | 1 | 1,200 | 20.0 |" in body
+    assert "| small | yade | 1 | periodic | 3 | 1 | 1,800 | 30.0 |" in body
+    assert "seed2" not in body
+    assert "| small | yade | 2 | 3,000 | 50.0 | 35.0 |" in body      # summed; wall 10:00-10:35
     src, body = got["kept-runs"]
     assert "| paper10 | yade | 2026-03-01T08:00:00+0000 | not recorded | 5 | 3 | 7,305 | 121.8 |" \
         in body and "183,870" in body
