@@ -264,7 +264,8 @@ def write_study(scene: str, ratios, containers, sizes=(), runs="runs", out="repo
     missing = [f"{mname}: {why}" for mname, _, why in absent]
     seed0 = base.particles.seed
     found = {k[:3]: t for k, t in every.items() if k[3] == seed0}
-    lines = [f"# Beyond the die: {scene} on {len(set(k[0] for k in found))} strain paths, "
+    n_paths = len(set(k[0] for k in found))
+    lines = [f"# Beyond the die: {scene} on {n_paths} strain path{'s' * (n_paths != 1)}, "
              f"{', '.join(sorted(set(k[1] for k in found)))} ({engine})", ""]
     lines += _missing_lines(base, absent, engine)
     N0 = base.particles.count
@@ -313,8 +314,9 @@ def _missing_lines(base, absent, engine: str) -> list:
     for _, sc, _ in absent:
         if sc.particles.seed != seed0:
             groups.setdefault(sc.particles.count, set()).add(sc.particles.seed)
-    lines = [f"Members without a record ({len(absent)}; `make paths SCENE={base.name}` "
-             f"runs them):", ""]
+    engine_arg = "" if engine == "pma" else f" ENGINE={engine}"
+    lines = [f"Members without a record ({len(absent)}; `make paths SCENE={base.name}"
+             f"{engine_arg}` runs them):", ""]
     lines += [f"- {m}: {why}" for m, why in own]
     flag = "" if engine == "pma" else f" --engine {engine}"
     for n, seeds in sorted(groups.items()):

@@ -61,6 +61,10 @@ CANDIDATES = {
     "lbfgs-1e-1": ({}, {"first_order_until": 1e-1}),
     "newton": ({}, {"first_order_until": 0.0}),
     "fire": ({}, {"first_order": "fire"}),
+    # L-BFGS with the Gauss-Newton Hessian's diagonal blocks as its initial inverse Hessian
+    "jacobi": ({"first_order": "lbfgs-jacobi"}, {}),
+    "jacobi-50": ({"first_order": "lbfgs-jacobi", "precondition_every": 50}, {}),
+    "jacobi-1000": ({"first_order": "lbfgs-jacobi", "precondition_every": 1000}, {}),
     "lbfgs-m30": ({"lbfgs_memory": 30}, {}),
     "lbfgs-m5": ({"lbfgs_memory": 5}, {}),
     "stall-1000": ({"first_order_stall": 1000}, {}),

@@ -263,9 +263,13 @@ SCHEMA: dict[str, dict[str, Field]] = {
                              "L-BFGS), 'scipy-lbfgsb' (scipy's L-BFGS-B, 3-5x dearer per "
                              "iteration at the paper scale) or 'fire' (the inertial FIRE 2.0, "
                              "gma.pma.minimize.fire; 2-4x the L-BFGS evaluations on tiny and more "
-                             "at the jamming transition).  Each finds a minimum; after a "
-                             "rearranging increment not always the same one.",
-                             _one_of(("lbfgs", "scipy-lbfgsb", "fire"))),
+                             "at the jamming transition) or 'lbfgs-jacobi' (L-BFGS whose initial "
+                             "inverse Hessian is the inverse of the Hessian's diagonal blocks: "
+                             "measured 2.3x fewer evaluations on the paper's last unjammed step, "
+                             "5x more on its first jammed one, benchmarks/bench_jamming_steps.py). "
+                             " Each finds a minimum; after a rearranging increment not always the "
+                             "same one.",
+                             _one_of(("lbfgs", "scipy-lbfgsb", "fire", "lbfgs-jacobi"))),
         "probes": Field(str, "both",
                         "'hessian': exact tangent only; 'relax': nonlinear probe relaxations like "
                         "YADE; 'both'.", _one_of(("hessian", "relax", "both"))),

@@ -11,6 +11,7 @@ import scipy.sparse as sp
 from gma import geometry, hertz
 from gma.conventions import strain_tensor
 from gma.pma import driver, kernel
+from gma.pma import minimize as minimize_mod
 from gma.pma.minimize import NewtonOptions, minimize
 from gma.pma.system import System
 
@@ -333,3 +334,65 @@ def test_stall_test_leaves_a_converging_lbfgs_alone():
     assert a.converged and b.converged
     assert a.fallback_iterations == b.fallback_iterations and a.factorizations == b.factorizations
     np.testing.assert_array_equal(a.x, b.x)
+
+
+def test_block_jacobi_inverts_the_shifted_diagonal_blocks():
+    rng = np.random.default_rng(3)
+    n, b = 12, 3
+    M = rng.normal(size=(n, n))
+    H = M @ M.T
+    H[:3, :] = H[:, :3] = 0.0                 # a block with no curvature (a rattler)
+    got = minimize_mod.block_jacobi(sp.csr_matrix(H), b, rel_shift=0.1)
+    blocks = [H[k:k + b, k:k + b] for k in range(0, n, b)]
+    mean = np.mean([np.trace(B) / b for B in blocks if np.trace(B) > 0])
+    for k, B in enumerate(blocks):
+        np.testing.assert_allclose(got[k], np.linalg.inv(B + 0.1 * mean * np.eye(b)),
+                                   rtol=1e-12, atol=1e-14)
+
+
+def test_two_loop_with_identity_blocks_is_the_scalar_two_loop():
+    """H0 = I blocks, scaled by s.y / y.y, is the plain recursion's H0: the same direction."""
+    rng = np.random.default_rng(5)
+    n, m = 30, 4
+    S, Y = rng.normal(size=(m, n)), rng.normal(size=(m, n))
+    Y = S + 0.1 * Y                             # positive curvature pairs
+    rho = 1.0 / np.einsum("ij,ij->i", S, Y)
+    g = rng.normal(size=n)
+    order = np.array([2, 1, 0, 3])
+    eye = np.repeat(np.eye(3)[None], n // 3, axis=0)
+    np.testing.assert_allclose(minimize_mod._two_loop_h0(g, S, Y, rho, order, eye),
+                               minimize_mod._two_loop(g, S, Y, rho, order, 3), rtol=1e-10)
+
+
+def test_jacobi_lbfgs_takes_a_badly_scaled_quadratic_in_fewer_evaluations():
+    """Block curvatures over six decades: the block-Jacobi H0 equilibrates them, the scalar
+    H0 cannot; both reach the same minimum."""
+    nb = 40
+    rng = np.random.default_rng(7)
+    blocks = []
+    for k in range(nb):
+        Q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        blocks.append(Q @ np.diag(10.0 ** rng.uniform(-3, 3, 3)) @ Q.T)
+    H = sp.block_diag(blocks, format="csc")
+    target = rng.normal(size=3 * nb)
+
+    def fun(x):
+        e = x - target
+        return float(0.5 * e @ (H @ e)), H @ e
+
+    def hess(x, dofs):
+        return H[dofs][:, dofs]
+
+    def res(x, g):
+        return float(np.abs(g).max())
+
+    options = NewtonOptions(first_order_until=1e-8, first_order_iterations=20000,
+                            max_iterations=0)
+    plain = minimize(fun, hess, np.zeros(3 * nb), res, 1e-8, options, x_scale=1.0,
+                     hess_psd=hess)
+    jacobi = minimize(fun, hess, np.zeros(3 * nb), res, 1e-8,
+                      replace(options, first_order="lbfgs-jacobi"), x_scale=1.0, hess_psd=hess)
+    assert jacobi.converged, jacobi.message
+    np.testing.assert_allclose(jacobi.x, target, atol=1e-8 * 1e3)
+    assert jacobi.fallback_iterations * 5 < plain.fallback_iterations, (
+        jacobi.fallback_iterations, plain.fallback_iterations)

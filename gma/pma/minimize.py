@@ -308,7 +308,7 @@ def _scipy_lbfgsb_burst(fun, residual, res: MinimizeResult, tol, iterations, x_r
 
 def _lbfgs_burst(fun, residual, res: MinimizeResult, tol, iterations, x_ref, stop=None,
                  x_scale=None, memory: int = 10, block: int = 3, energy_floor=None,
-                 stall: int = 0):
+                 stall: int = 0, hess=None, precondition_every: int = 0):
     """A burst of L-BFGS from res.x (in place on res), at most ``iterations``
     evaluations, stopped once the residual is below ``stop`` (default tol).
 
@@ -323,6 +323,13 @@ def _lbfgs_burst(fun, residual, res: MinimizeResult, tol, iterations, x_ref, sto
     ``stall`` (evaluations, 0: never): the burst also ends when the residual is not below a
     tenth of what it was ``stall`` evaluations before (L-BFGS creeping through a flat
     landscape, the jamming transition: Newton takes over).
+
+    ``hess`` (optional, ``hess(x, dofs)``, positive semi-definite): the initial inverse Hessian
+    of the recursion is the inverse of its diagonal blocks (block Jacobi,
+    :func:`block_jacobi`) instead of a multiple of the identity, rebuilt every
+    ``precondition_every`` evaluations (0: once, at the start).  Why: the stiffness of the
+    blocks spans decades where some contacts have just closed (Hertz: k ~ overlap^1/2), and a
+    scalar H0 takes every block's step at the stiffest one's scale.
     """
     stop = tol if stop is None else stop
     scale = float(x_scale) if x_scale else (float(np.max(np.abs(x_ref))) or 1.0)
@@ -332,12 +339,16 @@ def _lbfgs_burst(fun, residual, res: MinimizeResult, tol, iterations, x_ref, sto
     count = 0
     floor = -np.inf if energy_floor is None else energy_floor
     mark_count, mark_r = 0, r       # the stall test's reference point
+    h0, built = None, -1
     while count < iterations and r > stop and E >= floor:
         if stall and count - mark_count >= stall:
             if r > 0.1 * mark_r:
                 break
             mark_count, mark_r = count, r
-        d, slope = pairs.descent(g, block, scale)
+        if hess is not None and (built < 0 or (precondition_every
+                                               and count - built >= precondition_every)):
+            h0, built = block_jacobi(hess(x, np.ones(len(x), dtype=bool)), block), count
+        d, slope = pairs.descent(g, block, scale, h0)
         step, used = _backtrack(fun, residual, x, E, r, d, slope, _cap(d, 0.25 * scale, block),
                                 1e-10, iterations - count)
         count += used
@@ -369,13 +380,18 @@ class _Pairs:
         self.count = 0
         self.head = 0
 
-    def descent(self, g, block, scale):
-        """(d, g.d): the two-loop direction, or where there are no pairs or they give no descent
-        steepest descent with a largest component of 1e-3 scale (the pairs are then dropped)."""
+    def descent(self, g, block, scale, h0=None):
+        """(d, g.d): the two-loop direction (initial inverse Hessian: ``h0``'s blocks, (nb,
+        block, block), else s.y / y.y of the newest pair), or where there are no pairs or they
+        give no descent steepest descent with a largest component of 1e-3 scale (the pairs are
+        then dropped)."""
         slope = np.nan
         if self.count:
             order = (self.head - 1 - np.arange(self.count)) % self.memory    # newest first
-            d = _two_loop(g, self.S, self.Y, self.rho, order, block)
+            if h0 is None:
+                d = _two_loop(g, self.S, self.Y, self.rho, order, block)
+            else:
+                d = _two_loop_h0(g, self.S, self.Y, self.rho, order, h0)
             slope = _dot(g, d)
         if not (np.isfinite(slope) and slope < 0):
             self.count = 0
@@ -417,12 +433,11 @@ def _two_loop_py(g, S, Y, rho, order, block):
     return -q
 
 
-def _two_loop_fused(g, S, Y, rho, order, block):
-    """_two_loop_py in explicit loops (no temporaries: 0.24 ms against 0.34 ms at 22,000 dofs
-    and 10 pairs, compiled)."""
-    n = g.shape[0]
+def _first_loop(q, S, Y, rho, order):
+    """The recursion's first loop over the pairs ``order`` (newest first), in place on q;
+    returns the coefficients alpha."""
+    n = q.shape[0]
     m = order.shape[0]
-    q = g.copy()
     a = np.empty(m)
     for t in range(m):
         k = order[t]
@@ -433,6 +448,41 @@ def _two_loop_fused(g, S, Y, rho, order, block):
         a[t] = at
         for i in range(n):
             q[i] -= at * Y[k, i]
+    return a
+
+
+def _second_loop(q, S, Y, rho, order, a):
+    """The recursion's second loop (oldest pair first), in place on q."""
+    n = q.shape[0]
+    for t in range(order.shape[0] - 1, -1, -1):
+        k = order[t]
+        acc = 0.0
+        for i in range(n):
+            acc += Y[k, i] * q[i]
+        c = a[t] - rho[k] * acc
+        for i in range(n):
+            q[i] += c * S[k, i]
+
+
+def _descent_held(q, g, block):
+    """-q, with no step on the blocks whose gradient is exactly zero (in place)."""
+    n = q.shape[0]
+    for b0 in range(0, n, block):
+        loaded = False
+        for i in range(b0, b0 + block):
+            if g[i] != 0.0:
+                loaded = True
+        for i in range(b0, b0 + block):
+            q[i] = -q[i] if loaded else 0.0
+    return q
+
+
+def _two_loop_fused(g, S, Y, rho, order, block):
+    """_two_loop_py in explicit loops (no temporaries: 0.24 ms against 0.34 ms at 22,000 dofs
+    and 10 pairs, compiled)."""
+    n = g.shape[0]
+    q = g.copy()
+    a = _first_loop(q, S, Y, rho, order)
     k0 = order[0]
     sy = 0.0
     yy = 0.0
@@ -442,22 +492,56 @@ def _two_loop_fused(g, S, Y, rho, order, block):
     gamma = sy / yy
     for i in range(n):
         q[i] *= gamma
-    for t in range(m - 1, -1, -1):
-        k = order[t]
-        acc = 0.0
-        for i in range(n):
-            acc += Y[k, i] * q[i]
-        c = a[t] - rho[k] * acc
-        for i in range(n):
-            q[i] += c * S[k, i]
-    for b0 in range(0, n, block):
-        loaded = False
-        for i in range(b0, b0 + block):
-            if g[i] != 0.0:
-                loaded = True
-        for i in range(b0, b0 + block):
-            q[i] = -q[i] if loaded else 0.0
-    return q
+    _second_loop(q, S, Y, rho, order, a)
+    return _descent_held(q, g, block)
+
+
+def _two_loop_h0_fused(g, S, Y, rho, order, h0):
+    """_two_loop_fused with the initial inverse Hessian given as blocks h0 (nb, b, b), scaled
+    by s.y / y.h0.y of the newest pair (so that it matches the pair's curvature on average)."""
+    n = g.shape[0]
+    nb = h0.shape[0]
+    block = h0.shape[1]
+    q = g.copy()
+    a = _first_loop(q, S, Y, rho, order)
+    k0 = order[0]
+    sy = 0.0
+    yhy = 0.0
+    r = np.empty(n)
+    for b in range(nb):
+        for u in range(block):
+            acc_q = 0.0
+            acc_y = 0.0
+            for v in range(block):
+                acc_q += h0[b, u, v] * q[b * block + v]
+                acc_y += h0[b, u, v] * Y[k0, b * block + v]
+            r[b * block + u] = acc_q
+            sy += S[k0, b * block + u] * Y[k0, b * block + u]
+            yhy += Y[k0, b * block + u] * acc_y
+    gamma = sy / yhy if yhy > 0.0 else 1.0
+    for i in range(n):
+        q[i] = gamma * r[i]
+    _second_loop(q, S, Y, rho, order, a)
+    return _descent_held(q, g, block)
+
+
+def block_jacobi(H, block: int, rel_shift: float = 1e-2) -> np.ndarray:
+    """The inverses (nb, block, block) of the diagonal blocks of the sparse symmetric H, each
+    shifted by ``rel_shift`` times the mean diagonal of the nonzero blocks (so a block with
+    little or no curvature, a contact just closed or none, gets a bounded step, not an
+    infinite one)."""
+    H = sp.coo_matrix(H)
+    n = H.shape[0]
+    nb = n // block
+    keep = (H.row // block) == (H.col // block)
+    D = np.zeros((nb, block, block))
+    np.add.at(D, (H.row[keep] // block, H.row[keep] % block, H.col[keep] % block),
+              H.data[keep])
+    trace = np.einsum("bii->b", D) / block
+    loaded = trace > 0
+    shift = rel_shift * (float(trace[loaded].mean()) if loaded.any() else 1.0)
+    D += shift * np.eye(block)
+    return np.linalg.inv(D)
 
 
 def _dot_loop(a, b):
@@ -490,10 +574,16 @@ def _dot_blas(a, b) -> float:
 try:   # compiled where numba is installed (a pinned dependency): a tenth of the numpy loop's cost
     import numba as _numba
     # fastmath: the reductions vectorise (without it the fused loops are slower than np.dot)
+    # the loops the two recursions share first: the compiled callers bind these names
+    _first_loop = _numba.njit(cache=True, nogil=True, fastmath=True)(_first_loop)
+    _second_loop = _numba.njit(cache=True, nogil=True, fastmath=True)(_second_loop)
+    _descent_held = _numba.njit(cache=True, nogil=True, fastmath=True)(_descent_held)
     _two_loop = _numba.njit(cache=True, nogil=True, fastmath=True)(_two_loop_fused)
+    _two_loop_h0 = _numba.njit(cache=True, nogil=True, fastmath=True)(_two_loop_h0_fused)
     _dot_own = _numba.njit(cache=True, nogil=True, fastmath=True)(_dot_loop)
 except ImportError:  # pragma: no cover
     _two_loop = _two_loop_py
+    _two_loop_h0 = _two_loop_h0_fused
     _dot_own = _dot_einsum
 
 # The dot products set_dot_product chooses from: 'own' (the default: the compiled loop, numpy's
@@ -535,8 +625,9 @@ def _fire_burst(fun, residual, res: MinimizeResult, tol, iterations, x_ref, stop
 
 # The first-order methods of NewtonOptions.first_order; those in NEEDS_HESSIAN get the
 # positive semi-definite Hessian (hess_psd, else hess) as ``hess``.
-FIRST_ORDER = {"lbfgs": _lbfgs_burst, "scipy-lbfgsb": _scipy_lbfgsb_burst, "fire": _fire_burst}
-NEEDS_HESSIAN = ("fire",)
+FIRST_ORDER = {"lbfgs": _lbfgs_burst, "lbfgs-jacobi": _lbfgs_burst,
+               "scipy-lbfgsb": _scipy_lbfgsb_burst, "fire": _fire_burst}
+NEEDS_HESSIAN = ("fire", "lbfgs-jacobi")
 
 
 # --------------------------------------------------------------------------
@@ -560,6 +651,7 @@ class NewtonOptions:
     first_order: str = "lbfgs"         # the first-order method, a key of FIRST_ORDER
     lbfgs_memory: int = 10             # correction pairs of L-BFGS and L-BFGS-B
     first_order_stall: int = 0         # evaluations without a tenfold drop ending L-BFGS (0: off)
+    precondition_every: int = 200      # lbfgs-jacobi: evaluations between preconditioner rebuilds
     extrapolate: bool = True           # the secant step past a full Newton step ...
     max_extrapolation: float = 3.0     # ... to at most this alpha
     max_crawl: int = 20                # the crawl and stall stops once the budget is spent
@@ -570,7 +662,8 @@ class NewtonOptions:
             raise ValueError(f"NewtonOptions: first_order {self.first_order!r} is not one of "
                              f"{list(FIRST_ORDER)}")
         for name in ("max_iterations", "max_failures", "fallback_iterations", "retry_true",
-                     "first_order_iterations", "first_order_stall", "max_crawl"):
+                     "first_order_iterations", "first_order_stall", "max_crawl",
+                     "precondition_every"):
             if getattr(self, name) < 0:
                 raise ValueError(f"NewtonOptions: {name} = {getattr(self, name)!r} is negative")
         for name in ("block", "lbfgs_memory"):
@@ -602,8 +695,10 @@ def _first_order_burst(options: NewtonOptions, hess, hess_psd):
     extra = {}
     if options.first_order in NEEDS_HESSIAN:
         extra["hess"] = hess_psd or hess
-    if options.first_order == "lbfgs" and options.first_order_stall:
+    if options.first_order in ("lbfgs", "lbfgs-jacobi") and options.first_order_stall:
         extra["stall"] = options.first_order_stall
+    if options.first_order == "lbfgs-jacobi":
+        extra["precondition_every"] = options.precondition_every
     return functools.partial(FIRST_ORDER[options.first_order], memory=options.lbfgs_memory,
                              block=options.block, energy_floor=options.energy_floor, **extra)
 
