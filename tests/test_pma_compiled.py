@@ -50,6 +50,45 @@ def test_compiled_energy_and_gradient_equal_the_numpy_kernel(tiny_packing, polyd
     assert f_sum == pytest.approx(f.sum() + fw.sum(), rel=1e-12)
 
 
+def test_wall_lists_give_the_sums_over_every_particle_bit_for_bit(tiny_packing):
+    """The wall candidates of a configuration, then every particle moved by up to skin / 2
+    (the neighbour list's limit): the listed wall loop gives the full loop's energies,
+    gradient, force sum and count exactly, and leaves out most particles."""
+    x, pts, nrm, _ = _sheared_packing(tiny_packing, strain=0.05)
+    radii = np.full(len(x), R)
+    skin = 0.4 * R
+    lists = compiled.wall_candidates(x, radii, pts, nrm, skin)
+    rng = np.random.default_rng(11)
+    step = rng.normal(size=x.shape)
+    step *= (0.4999 * skin / np.linalg.norm(step, axis=1))[:, None]
+    for y in (x, x + step, x - step):
+        pairs = kernel.candidate_pairs(y, radii, skin)
+        full = compiled.energy_gradient(y, radii, pairs[:, 0], pairs[:, 1], pts, nrm,
+                                        LAW.n_pp, 0.7 * LAW.n_pw)
+        listed = compiled.energy_gradient(y, radii, pairs[:, 0], pairs[:, 1], pts, nrm,
+                                          LAW.n_pp, 0.7 * LAW.n_pw, lists)
+        assert full[0] == listed[0] and full[1] == listed[1] and full[3] == listed[3]
+        assert full[4] == listed[4] and full[1] > 0
+        np.testing.assert_array_equal(full[2], listed[2])
+    assert len(lists[1]) < 0.7 * len(pts) * len(x)
+
+
+def test_compiled_rebuild_test_is_the_numpy_one():
+    """NeighbourList with the compiled early-exit test rebuilds at the same moves as numpy's."""
+    rng = np.random.default_rng(2)
+    x = rng.uniform(0, 10 * R, (200, 3))
+    radii = np.full(200, R)
+    a = kernel.NeighbourList(0.4 * R)
+    b = kernel.NeighbourList(0.4 * R, compiled.moved_beyond)
+    for k in range(60):
+        x = x + rng.normal(scale=0.02 * R, size=x.shape)
+        a.get(x, radii)
+        b.get(x, radii)
+        assert a.builds == b.builds
+        np.testing.assert_array_equal(a.pairs, b.pairs)
+    assert a.builds > 3
+
+
 def test_compiled_kernel_of_a_configuration_without_contacts():
     x = np.array([[0.0, 0.0, 0.0], [5 * R, 0.0, 0.0]])
     epp, epw, g, f_sum, count = compiled.energy_gradient(

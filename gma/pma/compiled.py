@@ -25,7 +25,8 @@ except ImportError:  # pragma: no cover - numba is a pinned dependency
 AVAILABLE = numba is not None
 
 
-def _energy_gradient(x, radii, i0, j0, wall_points, wall_normals, n_pp, n_pw):
+def _energy_gradient(x, radii, i0, j0, wall_points, wall_normals, wall_start, wall_members,
+                     n_pp, n_pw):
     n = x.shape[0]
     grad = np.zeros((n, 3))
     e_pp = 0.0
@@ -61,7 +62,8 @@ def _energy_gradient(x, radii, i0, j0, wall_points, wall_normals, n_pp, n_pw):
         ny = wall_normals[w, 1]
         nz = wall_normals[w, 2]
         off = wall_points[w, 0] * nx + wall_points[w, 1] * ny + wall_points[w, 2] * nz
-        for p in range(n):
+        for idx in range(wall_start[w], wall_start[w + 1]):
+            p = wall_members[idx]
             h = radii[p] - (x[p, 0] * nx + x[p, 1] * ny + x[p, 2] * nz - off)
             if h <= 0.0:
                 continue
@@ -76,22 +78,66 @@ def _energy_gradient(x, radii, i0, j0, wall_points, wall_normals, n_pp, n_pw):
     return 0.4 * n_pp * e_pp, 0.4 * n_pw * e_pw, grad, f_sum, count
 
 
+def _moved_beyond(positions, reference, limit2):
+    """Whether any particle is more than sqrt(limit2) from its reference position (the
+    neighbour list's rebuild test; the squared distances summed as kernel.NeighbourList's)."""
+    for p in range(positions.shape[0]):
+        dx = positions[p, 0] - reference[p, 0]
+        dy = positions[p, 1] - reference[p, 1]
+        dz = positions[p, 2] - reference[p, 2]
+        if dx * dx + dy * dy + dz * dz > limit2:
+            return True
+    return False
+
+
 if AVAILABLE:
     _energy_gradient_jit = numba.njit(cache=True, nogil=True, fastmath=False)(_energy_gradient)
+    _moved_beyond_jit = numba.njit(cache=True, nogil=True, fastmath=False)(_moved_beyond)
 else:  # pragma: no cover
-    _energy_gradient_jit = None
+    _energy_gradient_jit = _moved_beyond_jit = None
 
 
-def energy_gradient(x, radii, i0, j0, wall_points, wall_normals, n_pp: float, n_pw: float):
+def energy_gradient(x, radii, i0, j0, wall_points, wall_normals, n_pp: float, n_pw: float,
+                    wall_lists=None):
     """(E_pp J, E_pw J, gradient (N, 3) N, sum of contact forces N, contacts) of positions
-    x (N, 3); see the module docstring."""
+    x (N, 3); see the module docstring.  ``wall_lists`` (start (W + 1,), members): the
+    particles each wall can touch (:func:`wall_candidates`), in increasing order; default
+    every particle at every wall (the same sums: a particle off the list has no overlap)."""
     if not AVAILABLE:
         raise RuntimeError("gma.pma.compiled needs numba (pip install numba, pinned in "
                            "pyproject.toml); or use System(..., backend='numpy')")
+    n, nw = len(x), len(wall_points)
+    if wall_lists is None:
+        wall_lists = (np.arange(nw + 1, dtype=np.int64) * n, np.tile(np.arange(n), nw))
+    start, members = wall_lists
     return _energy_gradient_jit(np.ascontiguousarray(x, dtype=np.float64),
                                 np.ascontiguousarray(radii, dtype=np.float64),
                                 np.ascontiguousarray(i0, dtype=np.int64),
                                 np.ascontiguousarray(j0, dtype=np.int64),
                                 np.ascontiguousarray(wall_points, dtype=np.float64),
                                 np.ascontiguousarray(wall_normals, dtype=np.float64),
+                                np.ascontiguousarray(start, dtype=np.int64),
+                                np.ascontiguousarray(members, dtype=np.int64),
                                 float(n_pp), float(n_pw))
+
+
+def wall_candidates(x, radii, wall_points, wall_normals, skin: float):
+    """(start (W + 1,), members): for each wall the particles (increasing index) whose
+    surface is within ``skin`` of its plane at positions x.  While no particle moves more than
+    skin / 2 from x (the neighbour list's test) and the walls stay, no other particle can
+    touch a wall, so energy_gradient over these lists equals the sum over every particle."""
+    x = np.asarray(x, dtype=float)
+    lists = []
+    for p0, nrm in zip(np.asarray(wall_points, float), np.asarray(wall_normals, float)):
+        reach = radii - (x @ nrm - p0 @ nrm)          # the overlap with the plane
+        lists.append(np.nonzero(reach > -skin)[0])
+    start = np.concatenate([[0], np.cumsum([len(m) for m in lists])]).astype(np.int64)
+    members = np.concatenate(lists).astype(np.int64) if lists else np.zeros(0, np.int64)
+    return start, members
+
+
+def moved_beyond(positions, reference, limit: float) -> bool:
+    """Whether any particle of positions (N, 3) is more than ``limit`` from reference."""
+    return bool(_moved_beyond_jit(np.ascontiguousarray(positions, dtype=np.float64),
+                                  np.ascontiguousarray(reference, dtype=np.float64),
+                                  float(limit) ** 2))

@@ -96,8 +96,11 @@ class NeighbourList:
     particle has moved more than skin / 2 since the last build (so no pair
     closer than R_i + R_j can be missing)."""
 
-    def __init__(self, skin: float):
+    def __init__(self, skin: float, moved_beyond=None):
+        """``moved_beyond(positions, reference, limit) -> bool`` (optional): the rebuild test
+        (gma.pma.compiled's, which stops at the first particle beyond); default numpy's."""
         self.skin = float(skin)
+        self.moved_beyond = moved_beyond
         self.reference = None
         self.pairs = np.zeros((0, 2), dtype=np.int64)
         self.i0 = self.j0 = np.zeros(0, dtype=np.int64)
@@ -106,6 +109,10 @@ class NeighbourList:
     def get(self, positions: np.ndarray, radii: np.ndarray) -> np.ndarray:
         if self.reference is None or self.reference.shape != positions.shape:
             return self._build(positions, radii)
+        if self.moved_beyond is not None:
+            if self.moved_beyond(positions, self.reference, 0.5 * self.skin):
+                return self._build(positions, radii)
+            return self.pairs
         moved = positions - self.reference
         if float(np.max(np.einsum("ij,ij->i", moved, moved), initial=0.0)) > (0.5 * self.skin) ** 2:
             return self._build(positions, radii)

@@ -83,7 +83,8 @@ class System:
         self.law = law
         self.radius = float(np.max(self.radii)) if self.n else 0.0
         self.skin = 0.4 * self.radius if skin is None else float(skin)
-        self.nlist = kernel.NeighbourList(self.skin)
+        self.nlist = kernel.NeighbourList(
+            self.skin, compiled.moved_beyond if backend == "compiled" else None)
         self.set_walls(wall_points, wall_normals, centre)
         self.evaluations = 0
 
@@ -93,6 +94,7 @@ class System:
         self.centre = np.asarray(centre, dtype=float)
         self._cache_x = None
         self._fast_x = None
+        self._wall_lists, self._wall_lists_build = None, -1
 
     # --- contacts, cached on the last position vector ---
 
@@ -124,9 +126,16 @@ class System:
             return epp + epw, kernel.gradient(c, self.law).ravel()
         x = np.asarray(xf, dtype=float).reshape(self.n, 3)
         self.nlist.get(x, self.radii)
+        if self._wall_lists_build != self.nlist.builds:
+            # the particles each wall can reach while the list stands (|x - reference| is
+            # at most skin / 2): the wall loop runs over a few hundred, not all N
+            self._wall_lists = compiled.wall_candidates(
+                self.nlist.reference, self.radii, self.wall_points, self.wall_normals,
+                self.skin)
+            self._wall_lists_build = self.nlist.builds
         epp, epw, g, f_sum, count = compiled.energy_gradient(
             x, self.radii, self.nlist.i0, self.nlist.j0, self.wall_points, self.wall_normals,
-            self.law.n_pp, self.law.n_pw)
+            self.law.n_pp, self.law.n_pw, self._wall_lists)
         # what residual() needs of this configuration, without a contact search
         self._fast_x = x.copy()
         self._fast_mean_force = f_sum / count if count else None
