@@ -416,7 +416,8 @@ def locate(run_dir, tol: float = JAMMING_TOL, log=None, write: bool = True) -> d
     system = System(radii, law, *geometry.walls(A, c), c)
 
     def relax(system, x, volume):
-        return driver.relax_state(system, x, sc, volume)
+        # every trial starts from the lower bracket's state, unjammed
+        return driver.relax_state(system, x, sc, volume, start_unjammed=True)
 
     if log:
         log(f"{run_dir}: jamming between step {k_u} (eps33 = {eps_u:.4f}, unjammed) and step "

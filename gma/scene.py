@@ -270,6 +270,15 @@ SCHEMA: dict[str, dict[str, Field]] = {
                              " Each finds a minimum; after a rearranging increment not always the "
                              "same one.",
                              _one_of(("lbfgs", "scipy-lbfgsb", "fire", "lbfgs-jacobi"))),
+        "unjammed_surrogate": Field(int, 0,
+                                    "L-BFGS evaluations of the harmonic surrogate (gma.pma."
+                                    "surrogate) on a step that starts from an unjammed state: "
+                                    "stopped at the first configuration below the unjammed "
+                                    "floor, else dropped for the Hertz relaxation from the "
+                                    "same start (0: off, every step relaxes the Hertz energy). "
+                                    "It reaches another unjammed configuration than the Hertz "
+                                    "relaxation, so the path after it is another sample "
+                                    "(docs/jamming.md).", _non_negative_int),
         "probes": Field(str, "both",
                         "'hessian': exact tangent only; 'relax': nonlinear probe relaxations like "
                         "YADE; 'both'.", _one_of(("hessian", "relax", "both"))),

@@ -26,10 +26,15 @@ AVAILABLE = numba is not None
 
 
 def _energy_gradient(x, radii, i0, j0, wall_points, wall_normals, wall_start, wall_members,
-                     n_pp, n_pw):
+                     n_pp, n_pw, k_pp, k_pw):
+    """The Hertz energies, and the gradient, force sum and contact count of the Hertz law, or
+    where k_pp > 0 of the harmonic surrogate 0.5 k g^2 (force k g; gma.pma.surrogate), whose
+    energy is the sixth value (0 for Hertz)."""
+    harmonic = k_pp > 0.0
     n = x.shape[0]
     grad = np.zeros((n, 3))
     e_pp = 0.0
+    e_h = 0.0
     f_sum = 0.0
     count = 0
     for k in range(i0.shape[0]):
@@ -46,7 +51,11 @@ def _energy_gradient(x, radii, i0, j0, wall_points, wall_normals, wall_start, wa
         g = rs - d
         sg = np.sqrt(g)
         e_pp += g * g * sg
-        f = n_pp * g * sg
+        if harmonic:
+            e_h += k_pp * g * g
+            f = k_pp * g
+        else:
+            f = n_pp * g * sg
         f_sum += f
         count += 1
         f = f / d                  # f u = (f / d) l
@@ -69,13 +78,17 @@ def _energy_gradient(x, radii, i0, j0, wall_points, wall_normals, wall_start, wa
                 continue
             sh = np.sqrt(h)
             e_pw += h * h * sh
-            fw = n_pw * h * sh
+            if harmonic:
+                e_h += k_pw * h * h
+                fw = k_pw * h
+            else:
+                fw = n_pw * h * sh
             f_sum += fw
             count += 1
             grad[p, 0] -= fw * nx
             grad[p, 1] -= fw * ny
             grad[p, 2] -= fw * nz
-    return 0.4 * n_pp * e_pp, 0.4 * n_pw * e_pw, grad, f_sum, count
+    return 0.4 * n_pp * e_pp, 0.4 * n_pw * e_pw, grad, f_sum, count, 0.5 * e_h
 
 
 def _moved_beyond(positions, reference, limit2):
@@ -103,6 +116,24 @@ def energy_gradient(x, radii, i0, j0, wall_points, wall_normals, n_pp: float, n_
     x (N, 3); see the module docstring.  ``wall_lists`` (start (W + 1,), members): the
     particles each wall can touch (:func:`wall_candidates`), in increasing order; default
     every particle at every wall (the same sums: a particle off the list has no overlap)."""
+    return _call(x, radii, i0, j0, wall_points, wall_normals, n_pp, n_pw, 0.0, 0.0,
+                 wall_lists)[:5]
+
+
+def harmonic_energy_gradient(x, radii, i0, j0, wall_points, wall_normals, n_pp: float,
+                             n_pw: float, k_pp: float, k_pw: float, wall_lists=None):
+    """(E_h J, E_Hertz J, dE_h/dx (N, 3) N, sum of the harmonic contact forces N, contacts) of
+    the harmonic surrogate 0.5 k g^2 (spring constants k_pp, k_pw > 0 N/m) with the same
+    contacts, and the Hertz energy of the same positions (gma.pma.surrogate)."""
+    if not (k_pp > 0 and k_pw > 0):
+        raise ValueError(f"harmonic_energy_gradient: k_pp = {k_pp!r}, k_pw = {k_pw!r}: both "
+                         f"must be positive")
+    epp, epw, g, f_sum, count, e_h = _call(x, radii, i0, j0, wall_points, wall_normals,
+                                           n_pp, n_pw, k_pp, k_pw, wall_lists)
+    return e_h, epp + epw, g, f_sum, count
+
+
+def _call(x, radii, i0, j0, wall_points, wall_normals, n_pp, n_pw, k_pp, k_pw, wall_lists):
     if not AVAILABLE:
         raise RuntimeError("gma.pma.compiled needs numba (pip install numba, pinned in "
                            "pyproject.toml); or use System(..., backend='numpy')")
@@ -118,7 +149,7 @@ def energy_gradient(x, radii, i0, j0, wall_points, wall_normals, n_pp: float, n_
                                 np.ascontiguousarray(wall_normals, dtype=np.float64),
                                 np.ascontiguousarray(start, dtype=np.int64),
                                 np.ascontiguousarray(members, dtype=np.int64),
-                                float(n_pp), float(n_pw))
+                                float(n_pp), float(n_pw), float(k_pp), float(k_pw))
 
 
 def wall_candidates(x, radii, wall_points, wall_normals, skin: float):

@@ -99,10 +99,34 @@ def relax_increment(system: System, x, scene):
                         increment_options(scene, unjammed_floor(system)))
 
 
-def relax_state(system: System, x, scene, volume: float):
-    """relax_increment, then measured and classified: (x (N, 3), System.measure's dict with
-    'iterations' and 'converged' added, state)."""
+def relax_from(system: System, x, scene, start_unjammed: bool):
+    """relax_increment of a step starting at x, by way of the harmonic surrogate first
+    (gma.pma.surrogate) where the scene asks for it and the step starts from an unjammed
+    state; the surrogate's evaluations are counted in the result's."""
+    if not (start_unjammed and scene.pma.unjammed_surrogate):
+        return relax_increment(system, x, scene)
+    from gma.pma import surrogate
+    r, spent = surrogate.relax_unjammed(system, x, scene.pma.unjammed_surrogate,
+                                        unjammed_floor(system))
+    if r is not None:
+        return r
     r = relax_increment(system, x, scene)
+    r.fallback_iterations += spent
+    r.evaluations += spent
+    return r
+
+
+def below_floor(system: System, x) -> bool:
+    """Whether positions x (N, 3) in the system's walls are an unjammed state (the energy
+    below the floor), from a contact search of their own (gma.pma.surrogate.hertz_energy)."""
+    from gma.pma import surrogate
+    return surrogate.hertz_energy(system, x) < unjammed_floor(system)
+
+
+def relax_state(system: System, x, scene, volume: float, start_unjammed: bool = False):
+    """relax_from, then measured and classified: (x (N, 3), System.measure's dict with
+    'iterations' and 'converged' added, state)."""
+    r = relax_from(system, x, scene, start_unjammed)
     xr = r.x.reshape(-1, 3)
     m = system.measure(xr, volume)
     m["iterations"] = r.iterations

@@ -50,6 +50,7 @@ class PmaEngine:
         self.box: Box | None = None
         self.tangents = None
         self.last = None          # (minimiser result, System.measure dict, state) of relax
+        self.start_unjammed = False  # the step starts from an unjammed state (impose_box)
 
     # --- the run's record ---
 
@@ -85,6 +86,10 @@ class PmaEngine:
         self._set_box(box)
 
     def impose_box(self, box: Box) -> None:
+        # whether the step starts from an unjammed state: a function of the checkpoint the
+        # step starts from, so a resumed run decides as an uninterrupted one
+        self.start_unjammed = bool(self.scene.pma.unjammed_surrogate) and driver.below_floor(
+            self.system, self.x)
         self.x = driver.map_to_die(self.box.A, self.box.c, self.x, box.A, box.c)
         self._set_box(box)
 
@@ -119,7 +124,7 @@ class PmaEngine:
 
     def relax(self, where: str, recorded: bool, log) -> Relaxed:
         # every step is relaxed to the scene's tolerance, recorded or not
-        r = driver.relax_increment(self.system, self.x, self.scene)
+        r = driver.relax_from(self.system, self.x, self.scene, self.start_unjammed)
         self.x = r.x.reshape(-1, 3)
         driver.check_state(self.system, self.x, where)
         relaxed, m = self._measure()

@@ -125,6 +125,17 @@ class System:
             epp, epw = kernel.energies(c, self.law)
             return epp + epw, kernel.gradient(c, self.law).ravel()
         x = np.asarray(xf, dtype=float).reshape(self.n, 3)
+        epp, epw, g, f_sum, count = compiled.energy_gradient(
+            x, self.radii, *self.candidates(x), self.wall_points, self.wall_normals,
+            self.law.n_pp, self.law.n_pw, self._wall_lists)
+        # what residual() needs of this configuration, without a contact search
+        self._fast_x = x.copy()
+        self._fast_mean_force = f_sum / count if count else None
+        return epp + epw, g.ravel()
+
+    def candidates(self, x) -> tuple[np.ndarray, np.ndarray]:
+        """The neighbour list's candidate pairs (i0, j0) at positions x (N, 3), rebuilt where a
+        particle has moved too far, and with it the wall lists (self._wall_lists)."""
         self.nlist.get(x, self.radii)
         if self._wall_lists_build != self.nlist.builds:
             # the particles each wall can reach while the list stands (|x - reference| is
@@ -133,13 +144,7 @@ class System:
                 self.nlist.reference, self.radii, self.wall_points, self.wall_normals,
                 self.skin)
             self._wall_lists_build = self.nlist.builds
-        epp, epw, g, f_sum, count = compiled.energy_gradient(
-            x, self.radii, self.nlist.i0, self.nlist.j0, self.wall_points, self.wall_normals,
-            self.law.n_pp, self.law.n_pw, self._wall_lists)
-        # what residual() needs of this configuration, without a contact search
-        self._fast_x = x.copy()
-        self._fast_mean_force = f_sum / count if count else None
-        return epp + epw, g.ravel()
+        return self.nlist.i0, self.nlist.j0
 
     def hess(self, xf, dofs):
         c = self.contacts(xf)
