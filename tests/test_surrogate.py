@@ -79,6 +79,22 @@ def test_a_jammed_step_falls_back_to_the_hertz_relaxation_from_the_same_start(ti
     assert off.fallback_iterations == ref.fallback_iterations
 
 
+def test_the_periodic_surrogate_stops_below_the_floor_and_measures_the_cells_energy(
+        tiny_scene, tiny_packing):
+    """In a periodic cell of tiny's spheres at a density short of jamming, the surrogate ends
+    below the floor; hertz_energy is the cell system's own energy."""
+    from gma.pma.periodic import PeriodicSystem
+    H = np.diag(tiny_packing.box) * 0.97
+    x = tiny_packing.positions * 0.97
+    s = PeriodicSystem(tiny_packing.radii, kernel.Law.from_scene(tiny_scene).n_pp, H)
+    assert surrogate.hertz_energy(s, x) == pytest.approx(s.fun(x.ravel())[0], rel=1e-12)
+    floor = geometry.unjammed_energy_floor(s.n, s.n_h, s.radius)
+    assert surrogate.hertz_energy(s, x) > floor
+    r, spent = surrogate.relax_unjammed(s, x, 20000, floor)
+    assert r is not None and r.energy < floor and 0 < spent <= 20000
+    assert r.energy == pytest.approx(surrogate.hertz_energy(s, r.x), rel=1e-9)
+
+
 def test_hertz_energy_leaves_the_system_as_it_was(tiny_scene, tiny_packing):
     x, s = _compressed(tiny_scene, tiny_packing, 0.06)
     s.fun(x.ravel())
@@ -88,12 +104,17 @@ def test_hertz_energy_leaves_the_system_as_it_was(tiny_scene, tiny_packing):
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("container", ["walls", "periodic"])
 def test_a_run_with_the_surrogate_resumes_to_the_uninterrupted_record(tiny_scene, tiny_packing,
-                                                                      tmp_path):
+                                                                      tmp_path, container):
     """Whether a step starts unjammed is a function of its checkpoint: stopped after the
     surrogate's first step and resumed, the record equals the uninterrupted one; its unjammed
     steps cost fewer evaluations than without the surrogate in all, and it records the same
-    first jammed step."""
+    first jammed step (tiny's die, between walls and in the periodic cell)."""
+    from gma import paths
+    if container == "periodic":
+        tiny_scene = paths.member_scene(tiny_scene, 0.0, "periodic").with_changes(
+            pma={"probes": "hessian"})
     sc = tiny_scene.with_changes(pma={"unjammed_surrogate": 20000})
     packing = tmp_path / "packing.npz"
     tiny_packing.save(packing)

@@ -99,18 +99,23 @@ def relax_increment(system: System, x, scene):
                         increment_options(scene, unjammed_floor(system)))
 
 
-def relax_from(system: System, x, scene, start_unjammed: bool):
+def relax_from(system, x, scene, start_unjammed: bool, floor: float | None = None):
     """relax_increment of a step starting at x, by way of the harmonic surrogate first
     (gma.pma.surrogate) where the scene asks for it and the step starts from an unjammed
-    state; the surrogate's evaluations are counted in the result's."""
+    state; the surrogate's evaluations are counted in the result's.  ``system``: a walled
+    System or a periodic one (then ``floor``, its unjammed floor, is given)."""
+    floor = unjammed_floor(system) if floor is None else floor
+
+    def hertz():
+        return system.relax(x, scene.pma.tolerance, increment_options(scene, floor))
+
     if not (start_unjammed and scene.pma.unjammed_surrogate):
-        return relax_increment(system, x, scene)
+        return hertz()
     from gma.pma import surrogate
-    r, spent = surrogate.relax_unjammed(system, x, scene.pma.unjammed_surrogate,
-                                        unjammed_floor(system))
+    r, spent = surrogate.relax_unjammed(system, x, scene.pma.unjammed_surrogate, floor)
     if r is not None:
         return r
-    r = relax_increment(system, x, scene)
+    r = hertz()
     r.fallback_iterations += spent
     r.evaluations += spent
     return r

@@ -548,10 +548,15 @@ def tangent(x, H, radii, n_h: float, pairs: Pairs | None = None,
 # --------------------------------------------------------------------------
 # compiled energy and gradient (the minimiser's hot path)
 
-def _energy_gradient_loop(x, radii, i0, j0, shift, n_h):
+def _energy_gradient_loop(x, radii, i0, j0, shift, n_h, k_h):
+    """The Hertz energy, and the gradient, force sum and contact count of the Hertz law, or
+    where k_h > 0 of the harmonic surrogate 0.5 k_h g^2 (gma.pma.surrogate), whose energy is
+    the fifth value (0 for Hertz)."""
+    harmonic = k_h > 0.0
     n = x.shape[0]
     grad = np.zeros((n, 3))
     e = 0.0
+    e_h = 0.0
     f_sum = 0.0
     count = 0
     for k in range(i0.shape[0]):
@@ -567,7 +572,11 @@ def _energy_gradient_loop(x, radii, i0, j0, shift, n_h):
         d = np.sqrt(d2)
         g = rs - d
         e += _law_energy(n_h, g)
-        f = _law_force(n_h, g)
+        if harmonic:
+            e_h += k_h * g * g
+            f = k_h * g
+        else:
+            f = _law_force(n_h, g)
         f_sum += f
         count += 1
         f = f / d
@@ -577,7 +586,7 @@ def _energy_gradient_loop(x, radii, i0, j0, shift, n_h):
         grad[j, 0] -= f * lx
         grad[j, 1] -= f * ly
         grad[j, 2] -= f * lz
-    return e, grad, f_sum, count
+    return e, grad, f_sum, count, 0.5 * e_h
 
 
 try:   # numba is a pinned dependency; the law is gma.hertz's, compiled, not restated
@@ -594,13 +603,27 @@ def energy_gradient_compiled(x, radii, pairs: Pairs, shift, n_h: float):
     """(E J, dE/dx (N, 3) N, sum of the contact forces N, contacts) over candidate ``pairs``
     with Cartesian image shifts ``shift`` = pairs.n @ H.T (M, 3): the same numbers as
     energy_gradient, in one compiled pass (numba)."""
+    return _compiled_pass(x, radii, pairs, shift, n_h, 0.0)[:4]
+
+
+def harmonic_energy_gradient_compiled(x, radii, pairs: Pairs, shift, n_h: float, k_h: float):
+    """(E_h J, E_Hertz J, dE_h/dx (N, 3) N, sum of the harmonic contact forces N, contacts) of
+    the harmonic surrogate 0.5 k_h g^2 (k_h > 0 N/m) over the same contacts, and the Hertz
+    energy of the same positions (gma.pma.surrogate)."""
+    if not k_h > 0:
+        raise ValueError(f"harmonic_energy_gradient_compiled: k_h = {k_h!r} must be positive")
+    e, grad, f_sum, count, e_h = _compiled_pass(x, radii, pairs, shift, n_h, k_h)
+    return e_h, e, grad, f_sum, count
+
+
+def _compiled_pass(x, radii, pairs: Pairs, shift, n_h: float, k_h: float):
     if not COMPILED:
         raise RuntimeError("energy_gradient_compiled needs numba (a pinned dependency)")
     return _loop(np.ascontiguousarray(x, dtype=np.float64),
                  np.ascontiguousarray(radii, dtype=np.float64),
                  np.ascontiguousarray(pairs.i, dtype=np.int64),
                  np.ascontiguousarray(pairs.j, dtype=np.int64),
-                 np.ascontiguousarray(shift, dtype=np.float64), float(n_h))
+                 np.ascontiguousarray(shift, dtype=np.float64), float(n_h), float(k_h))
 
 
 # --------------------------------------------------------------------------

@@ -31,7 +31,7 @@ import numpy as np
 from gma import geometry, hertz
 from gma.compaction import Box, ProbePoint, Relaxed
 from gma.conventions import PROBE_SETS, effects_of, probe_signs, strain_tensor
-from gma.pma import driver, kernel, minimize
+from gma.pma import driver, kernel, minimize, surrogate
 from gma.pma.engine import PmaEngine
 from gma.pma.periodic import COMPILED, PeriodicSystem
 
@@ -84,6 +84,9 @@ class PmaPeriodicEngine(PmaEngine):
         self.box = box
 
     def impose_box(self, box: Box) -> None:
+        # as the walled engine's: a function of the checkpoint the step starts from
+        self.start_unjammed = bool(self.scene.pma.unjammed_surrogate) and (
+            surrogate.hertz_energy(self.system, self.x) < self._floor())
         F = box.A @ np.linalg.inv(self.box.A)
         self.x = box.c + (self.x - self.box.c) @ F.T
         self._set_box(box)
@@ -109,8 +112,8 @@ class PmaPeriodicEngine(PmaEngine):
         return Relaxed(quantities, contacts, state, 0), m
 
     def relax(self, where: str, recorded: bool, log) -> Relaxed:
-        r = self.system.relax(self.x, self.scene.pma.tolerance,
-                              driver.increment_options(self.scene, self._floor()))
+        r = driver.relax_from(self.system, self.x, self.scene, self.start_unjammed,
+                              self._floor())
         self.x = r.x.reshape(-1, 3)
         driver.check_positions_finite(self.x, where)
         relaxed, m = self._measure()

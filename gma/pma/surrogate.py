@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from gma.pma import compiled, kernel
+from gma.pma import compiled, kernel, periodic
 from gma.pma.minimize import MinimizeResult, NewtonOptions
 from gma.pma.system import System
 
@@ -79,23 +79,53 @@ class HarmonicSystem(System):
     hess_psd = hess
 
 
-def hertz_energy(system: System, x) -> float:
-    """The Hertz energy (J) of positions x (N, 3) in the system's walls, from a contact search
-    of its own (the system's neighbour list and caches are left as they are, so a run that
-    asks this takes the same path as one that does not)."""
+class PeriodicHarmonicSystem(periodic.PeriodicSystem):
+    """HarmonicSystem's periodic twin: ``system``'s spheres in its cell with E_h."""
+
+    def __init__(self, system: periodic.PeriodicSystem, hertz_floor: float):
+        super().__init__(system.radii, system.n_h, system.H, skin=system._skin,
+                         backend="compiled")
+        self.k_h = self.n_h * np.sqrt(REFERENCE_OVERLAP * self.radius)
+        self.hertz_floor = float(hertz_floor)
+
+    def fun(self, xf):
+        self.evaluations += 1
+        x = np.asarray(xf, dtype=float).reshape(self.n, 3)
+        p = self.pairs(x)
+        E, E_hertz, g, f_sum, count = periodic.harmonic_energy_gradient_compiled(
+            x, self.radii, p, self._shift, self.n_h, self.k_h)
+        if E_hertz < self.hertz_floor:
+            raise BelowFloor(x.copy())
+        self._fast = (x.copy(), f_sum / count if count else None)
+        return E, g.ravel()
+
+    def hess(self, xf, dofs):
+        raise NotImplementedError("the surrogate is minimised with L-BFGS only")
+
+    hess_psd = hess
+
+
+def hertz_energy(system, x) -> float:
+    """The Hertz energy (J) of positions x (N, 3) in the system's walls or cell, from a contact
+    search of its own (the system's neighbour list and caches are left as they are, so a run
+    that asks this takes the same path as one that does not)."""
     x = np.asarray(x, dtype=float).reshape(-1, 3)
+    if isinstance(system, periodic.PeriodicSystem):
+        c = periodic.find_contacts(x, system.H, system.radii,
+                                   periodic.candidate_pairs(x, system.H, system.radii, 0.0))
+        return float(periodic.energy(c, system.n_h))
     pairs = kernel.candidate_pairs(x, system.radii, 0.0)
     c = kernel.find_contacts(x, system.radii, pairs, system.wall_points, system.wall_normals)
     return float(sum(kernel.energies(c, system.law)))
 
 
-def relax_unjammed(system: System, x, budget: int, floor: float
-                   ) -> tuple[MinimizeResult | None, int]:
+def relax_unjammed(system, x, budget: int, floor: float) -> tuple[MinimizeResult | None, int]:
     """The surrogate phase of a step that starts from an unjammed state x (N, 3), in the
-    system's walls: (a MinimizeResult of the Hertz energy at a configuration below ``floor``,
-    or None; the evaluations spent).  None: the budget ran out or E_h converged above zero;
-    the caller relaxes the Hertz energy from x."""
-    h = HarmonicSystem(system, floor)
+    system's walls or periodic cell: (a MinimizeResult of the Hertz energy at a configuration
+    below ``floor``, or None; the evaluations spent).  None: the budget ran out or E_h
+    converged above zero; the caller relaxes the Hertz energy from x."""
+    h = (PeriodicHarmonicSystem(system, floor) if isinstance(system, periodic.PeriodicSystem)
+         else HarmonicSystem(system, floor))
     options = NewtonOptions(max_iterations=0, first_order_until=SURROGATE_TOLERANCE,
                             first_order_iterations=int(budget))
     try:
