@@ -228,6 +228,11 @@ def main(argv=None) -> int:
                        "RUN_DIR/jamming.json")
     p.add_argument("run_dir")
     p.add_argument("--tol", type=float, default=1e-4, help="bracket width in eps33 (1e-4)")
+    p.add_argument("--unjammed-surrogate", type=int, default=None, metavar="N",
+                   help="the trials' pma.unjammed_surrogate budget (L-BFGS evaluations of the "
+                        "harmonic surrogate; 0: off) in place of the record's scene's")
+    p.add_argument("--out", default=None,
+                   help="where the result goes (default RUN_DIR/jamming.json)")
     p.set_defaults(func=_jamming)
     p = sub.add_parser("study", help="what accuracy costs in time (gma.study; --help there)",
                        add_help=False)

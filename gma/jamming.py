@@ -374,8 +374,11 @@ def start_positions(run_dir: Path, step: int) -> np.ndarray:
                              f"the bisection needs the last unjammed state")
 
 
-def locate(run_dir, tol: float = JAMMING_TOL, log=None, write: bool = True) -> dict:
-    """The jamming point of a run record (module docstring); written to RUN_DIR/jamming.json."""
+def locate(run_dir, tol: float = JAMMING_TOL, log=None, write: bool = True,
+           unjammed_surrogate: int | None = None, out_path=None) -> dict:
+    """The jamming point of a run record (module docstring); written to ``out_path`` (default
+    RUN_DIR/jamming.json).  ``unjammed_surrogate``: the trials' pma.unjammed_surrogate budget
+    in place of the record's scene's (gma.pma.surrogate; 0: off)."""
     from gma import record, scene as scene_mod
     from gma.pma import driver, kernel
     from gma.pma.system import System
@@ -383,6 +386,8 @@ def locate(run_dir, tol: float = JAMMING_TOL, log=None, write: bool = True) -> d
     run_dir = Path(run_dir)
     rec = record.read_record(run_dir)
     sc = scene_mod.from_dict(rec.meta["scene"])
+    if unjammed_surrogate is not None:
+        sc = sc.with_changes(pma={"unjammed_surrogate": int(unjammed_surrogate)})
     steps = rec.steps.sort_values("step").reset_index(drop=True)
     states = step_states(steps, sc, rec.meta.get("engine", ""))
     jammed = [i for i, s in enumerate(states) if s == geometry.STATE_JAMMED]
@@ -432,14 +437,15 @@ def locate(run_dir, tol: float = JAMMING_TOL, log=None, write: bool = True) -> d
                          f"(gma.geometry.classify_state); jammed: above it with residual below "
                          f"pma.tolerance = {sc.pma.tolerance:g}"),
            "tolerance_eps33": tol, "from_step": k_u, "to_step": k_j,
+           "unjammed_surrogate": sc.pma.unjammed_surrogate,
            "seconds": time.perf_counter() - t0, **onset.to_dict()}
     out["flags"] = flags + out["flags"]
     out["z_isostatic"] = Z_ISOSTATIC
+    out_path = Path(out_path) if out_path else run_dir / "jamming.json"
     if write:
-        record.atomic_write_bytes(run_dir / "jamming.json",
-                                  (json.dumps(out, indent=1) + "\n").encode())
+        record.atomic_write_bytes(out_path, (json.dumps(out, indent=1) + "\n").encode())
     if log:
-        log(f"{run_dir / 'jamming.json'}: eps33 = {onset.eps33:.5f} +- {onset.half_width:.1e} "
+        log(f"{out_path}: eps33 = {onset.eps33:.5f} +- {onset.half_width:.1e} "
             f"(relative density {onset.rel_density:.5f}), Z = {onset.coordination:.3f} without "
             f"{onset.n_rattlers} rattlers at eps33 = {onset.eps33_packing:.5f}"
             + (f"; flags {', '.join(out['flags'])}" if out["flags"] else ""))
@@ -447,6 +453,7 @@ def locate(run_dir, tol: float = JAMMING_TOL, log=None, write: bool = True) -> d
 
 
 def main_cli(args) -> int:
-    """``python -m gma jamming RUN_DIR [--tol 1e-4]``."""
-    locate(args.run_dir, tol=args.tol, log=lambda s: print(s, flush=True))
+    """``python -m gma jamming RUN_DIR [--tol 1e-4] [--unjammed-surrogate N] [--out PATH]``."""
+    locate(args.run_dir, tol=args.tol, log=lambda s: print(s, flush=True),
+           unjammed_surrogate=args.unjammed_surrogate, out_path=args.out)
     return 0

@@ -526,9 +526,14 @@ def _note_design(ev: _Evaluation, lin: "_Linear") -> None:
 
 
 def _carries_no_load(ev: _Evaluation) -> bool:
-    """No positive energy, or no probe moves the energy above the noise floor."""
+    """No positive energy, every probe relaxed to an unjammed state (the engine's flag: the
+    energy below the unjammed floor, gma.geometry.classify_state), or no probe moves the
+    energy above the noise floor."""
     floor = max(ev.noise_sd, 1e-300)
-    return not ev.E0 > 0 or bool(np.all(np.abs(ev.data.energy - ev.E0) <= floor))
+    all_unjammed = len(ev.data.flags) > 0 and all(
+        "unjammed" in str(f).lower().split(";") for f in ev.data.flags)
+    return (not ev.E0 > 0 or all_unjammed
+            or bool(np.all(np.abs(ev.data.energy - ev.E0) <= floor)))
 
 
 def _unloaded_result(ev: _Evaluation, lin: "_Linear", unknowns: str, names) -> ProbeResult:

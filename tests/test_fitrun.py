@@ -117,6 +117,22 @@ def test_unjammed_point(synthetic):
     assert "micro_none" in row["flags"]
 
 
+def test_a_point_whose_every_probe_relaxed_unjammed_is_not_fitted(synthetic):
+    """The engine flags a probe relaxation that ends below the unjammed floor 'unjammed'
+    (YADE's probes of a packing at the edge of jamming still move the energy above the
+    noise): when every probe of a point is, the point carries no load and is not fitted."""
+    rec, _, _ = synthetic
+    probes = rec.probes.copy()
+    probes["flag"] = probes.get("flag", "").astype(object) if "flag" in probes else ""
+    probes.loc[probes["step"] == 4, "flag"] = "unjammed"
+    table = fitrun.fit_record(FakeRecord(rec.steps, probes, rec.meta, rec._contacts))
+    row = table[table["step"] == 4].iloc[0]
+    assert "no_load_bearing" in row["flags"].split(";")
+    assert all(row[p] == 0.0 for p in PARAM_NAMES)
+    other = table[table["step"] == 8].iloc[0]
+    assert "no_load_bearing" not in other["flags"] and other["Kn"] > 0
+
+
 def test_jammed_points_measured_and_fitted(synthetic):
     _, nets, table = synthetic
     for s, net in nets.items():

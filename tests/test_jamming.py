@@ -179,7 +179,16 @@ def test_bisection_finds_the_onset_of_two_spheres_between_walls(tiny_scene):
     def relax(system, x, volume):      # the tiny scene's pma settings (tolerance 1e-9)
         return driver.relax_state(system, x, tiny_scene, volume)
 
+    with_surrogate = tiny_scene.with_changes(pma={"unjammed_surrogate": 5000})
+
+    def relax_surrogate(system, x, volume):   # the trials' start is the unjammed lower end
+        return driver.relax_state(system, x, with_surrogate, volume, start_unjammed=True)
+
+    on_s = jamming.bisect_onset(s, box, x0, 0.0, 0.15, relax_surrogate, tol=1e-4)
     on = jamming.bisect_onset(s, box, x0, 0.0, 0.15, relax, tol=1e-4)
+    # the onset is geometric: the surrogate's trials bracket the same strains
+    assert (on_s.eps33_unjammed, on_s.eps33_jammed) == (on.eps33_unjammed, on.eps33_jammed)
+    assert on_s.energy == pytest.approx(on.energy, rel=1e-9)
     assert on.eps33_jammed - on.eps33_unjammed <= 1e-4
     assert on.eps33_unjammed <= eps_star <= on.eps33_jammed
     assert on.eps33_unjammed <= eps_floor <= on.eps33_jammed
