@@ -100,7 +100,7 @@ from scipy.spatial import cKDTree
 
 from gma import geometry, hertz
 from gma.conventions import VOIGT_ORDER, affine_map
-from gma.pma import linalg
+from gma.pma import compiled, linalg
 from gma.pma.minimize import MinimizeResult, NewtonOptions, minimize
 from gma.tensors import VOIGT_WEIGHTS
 
@@ -690,9 +690,15 @@ class PeriodicSystem:
     def pairs(self, x) -> Pairs:
         x = np.asarray(x, dtype=float).reshape(self.n, 3)
         if self._ref is not None:
-            m = x - self._ref
-            if float(np.max(np.einsum("ij,ij->i", m, m), initial=0.0)) <= (0.5 * self.skin) ** 2:
-                return self._pairs
+            if self.backend == "compiled":
+                # the same test, stopped at the first sphere beyond (gma.pma.compiled)
+                if not compiled.moved_beyond(x, self._ref, 0.5 * self.skin):
+                    return self._pairs
+            else:
+                m = x - self._ref
+                if float(np.max(np.einsum("ij,ij->i", m, m), initial=0.0)) \
+                        <= (0.5 * self.skin) ** 2:
+                    return self._pairs
         self._pairs = candidate_pairs(x, self.H, self.radii, self.skin)
         self._shift = self._pairs.n @ self.H.T
         self._ref = x.copy()
