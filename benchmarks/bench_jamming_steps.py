@@ -65,6 +65,9 @@ CANDIDATES = {
     "jacobi": ({"first_order": "lbfgs-jacobi"}, {}),
     "jacobi-50": ({"first_order": "lbfgs-jacobi", "precondition_every": 50}, {}),
     "jacobi-1000": ({"first_order": "lbfgs-jacobi", "precondition_every": 1000}, {}),
+    # L-BFGS with the factorised (shifted) Gauss-Newton Hessian as its initial inverse Hessian
+    "hessian": ({"first_order": "lbfgs-hessian"}, {}),
+    "hessian-1000": ({"first_order": "lbfgs-hessian", "precondition_every": 1000}, {}),
     "lbfgs-m30": ({"lbfgs_memory": 30}, {}),
     "lbfgs-m5": ({"lbfgs_memory": 5}, {}),
     "stall-1000": ({"first_order_stall": 1000}, {}),

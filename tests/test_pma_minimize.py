@@ -396,3 +396,7 @@ def test_jacobi_lbfgs_takes_a_badly_scaled_quadratic_in_fewer_evaluations():
     np.testing.assert_allclose(jacobi.x, target, atol=1e-8 * 1e3)
     assert jacobi.fallback_iterations * 5 < plain.fallback_iterations, (
         jacobi.fallback_iterations, plain.fallback_iterations)
+    # the whole factorised Hessian as H0: on a quadratic, Newton's step from the first one
+    whole = minimize(fun, hess, np.zeros(3 * nb), res, 1e-8,
+                     replace(options, first_order="lbfgs-hessian"), x_scale=1.0, hess_psd=hess)
+    assert whole.converged and whole.fallback_iterations <= 40, whole.fallback_iterations

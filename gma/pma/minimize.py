@@ -308,7 +308,8 @@ def _scipy_lbfgsb_burst(fun, residual, res: MinimizeResult, tol, iterations, x_r
 
 def _lbfgs_burst(fun, residual, res: MinimizeResult, tol, iterations, x_ref, stop=None,
                  x_scale=None, memory: int = 10, block: int = 3, energy_floor=None,
-                 stall: int = 0, hess=None, precondition_every: int = 0):
+                 stall: int = 0, hess=None, precondition_every: int = 0,
+                 precondition: str = "jacobi"):
     """A burst of L-BFGS from res.x (in place on res), at most ``iterations``
     evaluations, stopped once the residual is below ``stop`` (default tol).
 
@@ -325,9 +326,10 @@ def _lbfgs_burst(fun, residual, res: MinimizeResult, tol, iterations, x_ref, sto
     landscape, the jamming transition: Newton takes over).
 
     ``hess`` (optional, ``hess(x, dofs)``, positive semi-definite): the initial inverse Hessian
-    of the recursion is the inverse of its diagonal blocks (block Jacobi,
-    :func:`block_jacobi`) instead of a multiple of the identity, rebuilt every
-    ``precondition_every`` evaluations (0: once, at the start).  Why: the stiffness of the
+    of the recursion is, with ``precondition`` 'jacobi', the inverse of its diagonal blocks
+    (:func:`block_jacobi`), with 'hessian' the whole matrix's, shifted to positive definite
+    and factorised (:func:`hessian_solve`), instead of a multiple of the identity; rebuilt
+    every ``precondition_every`` evaluations (0: once, at the start).  Why: the stiffness of the
     blocks spans decades where some contacts have just closed (Hertz: k ~ overlap^1/2), and a
     scalar H0 takes every block's step at the stiffest one's scale.
     """
@@ -347,7 +349,9 @@ def _lbfgs_burst(fun, residual, res: MinimizeResult, tol, iterations, x_ref, sto
             mark_count, mark_r = count, r
         if hess is not None and (built < 0 or (precondition_every
                                                and count - built >= precondition_every)):
-            h0, built = block_jacobi(hess(x, np.ones(len(x), dtype=bool)), block), count
+            H = hess(x, np.ones(len(x), dtype=bool))
+            h0 = block_jacobi(H, block) if precondition == "jacobi" else hessian_solve(H)
+            built = count
         d, slope = pairs.descent(g, block, scale, h0)
         step, used = _backtrack(fun, residual, x, E, r, d, slope, _cap(d, 0.25 * scale, block),
                                 1e-10, iterations - count)
@@ -390,6 +394,12 @@ class _Pairs:
             order = (self.head - 1 - np.arange(self.count)) % self.memory    # newest first
             if h0 is None:
                 d = _two_loop(g, self.S, self.Y, self.rho, order, block)
+            elif callable(h0):
+                q = g.copy()
+                a = _first_loop(q, self.S, self.Y, self.rho, order)
+                q = h0(q)
+                _second_loop(q, self.S, self.Y, self.rho, order, a)
+                d = _descent_held(q, g, block)
             else:
                 d = _two_loop_h0(g, self.S, self.Y, self.rho, order, h0)
             slope = _dot(g, d)
@@ -544,6 +554,16 @@ def block_jacobi(H, block: int, rel_shift: float = 1e-2) -> np.ndarray:
     return np.linalg.inv(D)
 
 
+def hessian_solve(H, rel_shift: float = 1e-4):
+    """q -> (H + mu I)^-1 q for the sparse symmetric positive semi-definite H, with mu the
+    smallest of rel_shift, 10 rel_shift ... times the mean diagonal that makes the Cholesky
+    factorisation succeed (:func:`factorize`)."""
+    d = np.abs(H.diagonal())
+    scale = float(d[d > 0].mean()) if np.any(d > 0) else 1.0
+    fac = factorize(sp.csc_matrix(H), np.ones(H.shape[0], dtype=bool), scale, rel_shift)
+    return fac.solve
+
+
 def _dot_loop(a, b):
     """a . b of two flat float arrays, in one loop (compiled below)."""
     acc = 0.0
@@ -626,8 +646,9 @@ def _fire_burst(fun, residual, res: MinimizeResult, tol, iterations, x_ref, stop
 # The first-order methods of NewtonOptions.first_order; those in NEEDS_HESSIAN get the
 # positive semi-definite Hessian (hess_psd, else hess) as ``hess``.
 FIRST_ORDER = {"lbfgs": _lbfgs_burst, "lbfgs-jacobi": _lbfgs_burst,
+               "lbfgs-hessian": _lbfgs_burst,
                "scipy-lbfgsb": _scipy_lbfgsb_burst, "fire": _fire_burst}
-NEEDS_HESSIAN = ("fire", "lbfgs-jacobi")
+NEEDS_HESSIAN = ("fire", "lbfgs-jacobi", "lbfgs-hessian")
 
 
 # --------------------------------------------------------------------------
@@ -695,10 +716,11 @@ def _first_order_burst(options: NewtonOptions, hess, hess_psd):
     extra = {}
     if options.first_order in NEEDS_HESSIAN:
         extra["hess"] = hess_psd or hess
-    if options.first_order in ("lbfgs", "lbfgs-jacobi") and options.first_order_stall:
+    if options.first_order.startswith("lbfgs") and options.first_order_stall:
         extra["stall"] = options.first_order_stall
-    if options.first_order == "lbfgs-jacobi":
+    if options.first_order in ("lbfgs-jacobi", "lbfgs-hessian"):
         extra["precondition_every"] = options.precondition_every
+        extra["precondition"] = options.first_order.split("-")[1]
     return functools.partial(FIRST_ORDER[options.first_order], memory=options.lbfgs_memory,
                              block=options.block, energy_floor=options.energy_floor, **extra)
 
