@@ -93,7 +93,7 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
 import bench_jamming_steps as steps  # noqa: E402
-from gma.pma import compiled, driver, kernel  # noqa: E402
+from gma.pma import driver, kernel, surrogate  # noqa: E402
 from gma.pma.system import System  # noqa: E402
 
 # name -> (surrogate minimiser: 'lbfgs' (then Newton), 'newton' or 'warm'; L-BFGS
@@ -105,14 +105,6 @@ CANDIDATES = {
     "warm-2000": ("warm", 2000),
     "warm-10000": ("warm", 10000),
 }
-
-
-class BelowFloor(Exception):
-    """A configuration with a Hertz energy below the unjammed floor was evaluated."""
-
-    def __init__(self, x):
-        super().__init__("Hertz energy below the unjammed floor")
-        self.x = x
 
 
 class OutOfTime(Exception):
@@ -146,81 +138,14 @@ class TimedSystem(Timed, System):
         return E, g
 
 
-def _harmonic_pass(x, radii, i0, j0, wall_points, wall_normals, k_pp, k_pw, n_pp, n_pw):
-    """(E_h, E_Hertz, dE_h/dx (N, 3), sum of harmonic contact forces, contacts): one pass over
-    the candidate pairs and the walls, positive overlaps only."""
-    n = x.shape[0]
-    grad = np.zeros((n, 3))
-    sum_g2 = sum_g25 = sum_f = 0.0
-    count = 0
-    l = np.empty(3)
-    for k in range(i0.shape[0]):
-        a, b = i0[k], j0[k]
-        for q in range(3):
-            l[q] = x[b, q] - x[a, q]
-        d = np.sqrt(l[0] * l[0] + l[1] * l[1] + l[2] * l[2])
-        g = radii[a] + radii[b] - d
-        if g > 0.0:
-            sum_g2 += g * g
-            sum_g25 += g * g * np.sqrt(g)
-            sum_f += k_pp * g
-            count += 1
-            s = k_pp * g / d
-            for q in range(3):         # the force k g u on b, its opposite on a
-                grad[a, q] += s * l[q]
-                grad[b, q] -= s * l[q]
-    wall_g2 = wall_g25 = 0.0
-    for w in range(wall_points.shape[0]):
-        nrm = wall_normals[w]
-        off = wall_points[w, 0] * nrm[0] + wall_points[w, 1] * nrm[1] + wall_points[w, 2] * nrm[2]
-        for p in range(n):
-            h = radii[p] + off - (x[p, 0] * nrm[0] + x[p, 1] * nrm[1] + x[p, 2] * nrm[2])
-            if h > 0.0:
-                wall_g2 += h * h
-                wall_g25 += h * h * np.sqrt(h)
-                sum_f += k_pw * h
-                count += 1
-                for q in range(3):
-                    grad[p, q] -= k_pw * h * nrm[q]
-    return (0.5 * (k_pp * sum_g2 + k_pw * wall_g2), 0.4 * (n_pp * sum_g25 + n_pw * wall_g25),
-            grad, sum_f, count)
-
-
-if compiled.AVAILABLE:
-    import numba
-    # compiled at the first call, before the clock starts (no cache file)
-    _harmonic = numba.njit(nogil=True)(_harmonic_pass)
-else:  # pragma: no cover
-    _harmonic = _harmonic_pass
-
-
-class HarmonicSystem(Timed, System):
-    """The walled System with the harmonic energy E_h (module docstring) for the minimiser:
-    its fun, Hessians and contact forces; contacts, rattlers and split are the System's (they
-    are geometric).  ``hertz_floor`` (J): fun raises BelowFloor at the first configuration
-    whose Hertz energy is below it."""
-
-    def __init__(self, radii, law, wall_points, wall_normals, centre, reference_overlap,
-                 hertz_floor=-np.inf):
-        super().__init__(radii, law, wall_points, wall_normals, centre)
-        root = np.sqrt(reference_overlap * self.radius)
-        self.k_pp, self.k_pw = law.n_pp * root, law.n_pw * root
-        self.hertz_floor = hertz_floor
+class HarmonicSystem(Timed, surrogate.HarmonicSystem):
+    """gma.pma.surrogate's HarmonicSystem of the walled ``system`` with the deadline, and the
+    Hessians of E_h (for the surrogate-newton candidate) and its contact forces."""
 
     def fun(self, xf):
-        self.evaluations += 1
-        x = np.asarray(xf, dtype=float).reshape(self.n, 3)
-        self.nlist.get(x, self.radii)
-        E, E_hertz, g, f_sum, count = _harmonic(
-            np.ascontiguousarray(x), self.radii, self.nlist.i0, self.nlist.j0,
-            self.wall_points, self.wall_normals, self.k_pp, self.k_pw,
-            self.law.n_pp, self.law.n_pw)
-        self._fast_x = x.copy()
-        self._fast_mean_force = f_sum / count if count else None
-        if E_hertz < self.hertz_floor:
-            raise BelowFloor(x.copy())
-        self.keep(x, E)
-        return E, g.ravel()
+        E, g = super().fun(xf)
+        self.keep(xf, E)
+        return E, g
 
     def hertz_form(self, c: kernel.Contacts):
         """(contacts, law) on which kernel's Hertz blocks are the harmonic ones: a Hertz
@@ -254,7 +179,7 @@ def surrogate_phase(h: HarmonicSystem, x, sc, kind, warm, tol):
         o = replace(o, first_order_until=tol, first_order_iterations=warm, max_iterations=1)
     try:
         r = h.relax(x, tol, o)
-    except BelowFloor as stop:
+    except surrogate.BelowFloor as stop:
         return stop.x, "below_floor"
     end = "converged" if r.converged else "budget"
     if kind == "warm":
@@ -279,10 +204,10 @@ def measure(sc0, radii, cases, names, prefix, seconds, reference_overlap, tol):
             t, cpu = time.perf_counter(), time.process_time()
             x, sur_end, sur_evals, sur_s, builds = x0, "-", 0, 0.0, -s.nlist.builds
             if spec is not None:
-                hs = HarmonicSystem(radii, law, pts, nrm, c, reference_overlap, floor)
+                hs = HarmonicSystem(System(radii, law, pts, nrm, c), floor, reference_overlap)
                 try:
                     hs.fun(x0.ravel())
-                except BelowFloor:
+                except surrogate.BelowFloor:
                     pass
                 hs.evaluations = 0
                 hs.start_clock(seconds)

@@ -75,7 +75,7 @@ def tangent_of_state(contacts_path, scene) -> dict:
             return t.hessian, t.flags
     floor = geometry.unjammed_energy_floor(system.n, law.n_pp, system.radius)
     x0 = np.asarray(data["positions"], float)
-    r = system.relax(x0, scene.pma.tolerance, driver.increment_options(scene, floor))
+    r = driver.relax_increment(system, x0, scene, floor)
     x1 = r.x.reshape(-1, 3)
     (C0, flags0), (C1, flags1) = tangent(x0), tangent(x1)
     return {"at_record": C0, "relaxed": C1, "energy_record": measure(x0)["energy"],

@@ -92,11 +92,12 @@ def classify(system: System, m: dict, scene) -> str:
                                    m["residual"], scene.pma.tolerance)
 
 
-def relax_increment(system: System, x, scene):
+def relax_increment(system, x, scene, floor: float | None = None):
     """Relax a compaction increment (or an unjammed probe) with the scene's pma budget; it
-    stops as soon as the energy is below the unjammed floor (unjammed_floor)."""
-    return system.relax(x, scene.pma.tolerance,
-                        increment_options(scene, unjammed_floor(system)))
+    stops as soon as the energy is below the unjammed floor (``floor``, default
+    unjammed_floor of a walled System; a periodic system's is given)."""
+    floor = unjammed_floor(system) if floor is None else floor
+    return system.relax(x, scene.pma.tolerance, increment_options(scene, floor))
 
 
 def relax_from(system, x, scene, start_unjammed: bool, floor: float | None = None):
@@ -105,27 +106,24 @@ def relax_from(system, x, scene, start_unjammed: bool, floor: float | None = Non
     state; the surrogate's evaluations are counted in the result's.  ``system``: a walled
     System or a periodic one (then ``floor``, its unjammed floor, is given)."""
     floor = unjammed_floor(system) if floor is None else floor
-
-    def hertz():
-        return system.relax(x, scene.pma.tolerance, increment_options(scene, floor))
-
     if not (start_unjammed and scene.pma.unjammed_surrogate):
-        return hertz()
+        return relax_increment(system, x, scene, floor)
     from gma.pma import surrogate
     r, spent = surrogate.relax_unjammed(system, x, scene.pma.unjammed_surrogate, floor)
     if r is not None:
         return r
-    r = hertz()
+    r = relax_increment(system, x, scene, floor)
     r.fallback_iterations += spent
     r.evaluations += spent
     return r
 
 
-def below_floor(system: System, x) -> bool:
+def below_floor(system, x, floor: float | None = None) -> bool:
     """Whether positions x (N, 3) in the system's walls are an unjammed state (the energy
     below the floor), from a contact search of their own (gma.pma.surrogate.hertz_energy)."""
     from gma.pma import surrogate
-    return surrogate.hertz_energy(system, x) < unjammed_floor(system)
+    return surrogate.hertz_energy(system, x) < (unjammed_floor(system) if floor is None
+                                                else floor)
 
 
 def relax_state(system: System, x, scene, volume: float, start_unjammed: bool = False):

@@ -31,7 +31,7 @@ import numpy as np
 from gma import geometry, hertz
 from gma.compaction import Box, ProbePoint, Relaxed
 from gma.conventions import PROBE_SETS, effects_of, probe_signs, strain_tensor
-from gma.pma import driver, kernel, minimize, surrogate
+from gma.pma import driver, kernel, minimize
 from gma.pma.engine import PmaEngine
 from gma.pma.periodic import COMPILED, PeriodicSystem
 
@@ -85,8 +85,8 @@ class PmaPeriodicEngine(PmaEngine):
 
     def impose_box(self, box: Box) -> None:
         # as the walled engine's: a function of the checkpoint the step starts from
-        self.start_unjammed = bool(self.scene.pma.unjammed_surrogate) and (
-            surrogate.hertz_energy(self.system, self.x) < self._floor())
+        self.start_unjammed = bool(self.scene.pma.unjammed_surrogate) and driver.below_floor(
+            self.system, self.x, self._floor())
         F = box.A @ np.linalg.inv(self.box.A)
         self.x = box.c + (self.x - self.box.c) @ F.T
         self._set_box(box)

@@ -54,10 +54,11 @@ class HarmonicSystem(System):
     geometric).  ``fun`` raises BelowFloor at the first configuration whose Hertz energy is
     below ``hertz_floor``."""
 
-    def __init__(self, system: System, hertz_floor: float):
+    def __init__(self, system: System, hertz_floor: float,
+                 reference_overlap: float = REFERENCE_OVERLAP):
         super().__init__(system.radii, system.law, system.wall_points, system.wall_normals,
                          system.centre, skin=system.skin, backend="compiled")
-        root = np.sqrt(REFERENCE_OVERLAP * self.radius)
+        root = np.sqrt(reference_overlap * self.radius)
         self.k_pp, self.k_pw = self.law.n_pp * root, self.law.n_pw * root
         self.hertz_floor = float(hertz_floor)
 
