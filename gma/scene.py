@@ -266,7 +266,8 @@ SCHEMA: dict[str, dict[str, Field]] = {
                              "at the jamming transition) or 'lbfgs-jacobi' (L-BFGS whose initial "
                              "inverse Hessian is the inverse of the Hessian's diagonal blocks: "
                              "measured 2.3x fewer evaluations on the paper's last unjammed step, "
-                             "5x more on its first jammed one, benchmarks/bench_jamming_steps.py). "
+                             "5x more on its first jammed one, one start each, "
+                             "benchmarks/bench_jamming_steps.py). "
                              " Each finds a minimum; after a rearranging increment not always the "
                              "same one.",
                              _one_of(("lbfgs", "scipy-lbfgsb", "fire", "lbfgs-jacobi"))),
