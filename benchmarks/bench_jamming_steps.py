@@ -59,6 +59,8 @@ CANDIDATES = {
     "baseline": ({}, {}),
     "lbfgs-1e-2": ({}, {"first_order_until": 1e-2}),
     "lbfgs-1e-1": ({}, {"first_order_until": 1e-1}),
+    "lbfgs-1e-3": ({}, {"first_order_until": 1e-3}),
+    "lbfgs-1e-4": ({}, {"first_order_until": 1e-4}),
     "newton": ({}, {"first_order_until": 0.0}),
     "fire": ({}, {"first_order": "fire"}),
     # L-BFGS with the Gauss-Newton Hessian's diagonal blocks as its initial inverse Hessian
@@ -68,7 +70,9 @@ CANDIDATES = {
     # L-BFGS with the factorised (shifted) Gauss-Newton Hessian as its initial inverse Hessian
     "hessian": ({"first_order": "lbfgs-hessian"}, {}),
     "hessian-1000": ({"first_order": "lbfgs-hessian", "precondition_every": 1000}, {}),
+    "lbfgs-m20": ({"lbfgs_memory": 20}, {}),
     "lbfgs-m30": ({"lbfgs_memory": 30}, {}),
+    "lbfgs-m50": ({"lbfgs_memory": 50}, {}),
     "lbfgs-m5": ({"lbfgs_memory": 5}, {}),
     "stall-1000": ({"first_order_stall": 1000}, {}),
     "stall-3000": ({"first_order_stall": 3000}, {}),

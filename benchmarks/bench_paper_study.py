@@ -1,5 +1,8 @@
-"""The whole pma paper study, candidates side by side: today's relaxation against the harmonic
-surrogate of the unjammed steps (pma.unjammed_surrogate), one process each, started together.
+"""The whole pma paper study, candidates side by side, one process each, started together:
+'base' (the scene as it is), 'surrogate' (the harmonic surrogate of the unjammed steps,
+pma.unjammed_surrogate = --budget), 'memory20' and 'memory30' (pma.lbfgs_memory), and
+'python-burst' (the L-BFGS loop in Python, as before gma.pma.compiled_lbfgs: the same record
+as 'base' but the seconds, which the table checks).
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_paper_study.py \
         [--scene scenes/paper.toml] [--packing runs/paper10/packing.npz] \
@@ -40,7 +43,13 @@ sys.path.insert(0, str(REPO))
 from gma import scene as scene_mod  # noqa: E402
 
 # candidate -> its [pma] changes (budget substituted)
-CANDIDATES = {"base": {}, "surrogate": {"unjammed_surrogate": "budget"}}
+CANDIDATES = {"base": {}, "surrogate": {"unjammed_surrogate": "budget"},
+              "memory20": {"lbfgs_memory": 20}, "memory30": {"lbfgs_memory": 30},
+              "python-burst": {}}
+# candidate -> Python run in its process before the compaction: 'python-burst' is the code
+# before gma.pma.compiled_lbfgs (the L-BFGS loop in Python; the same iterates, so the same
+# record but the seconds)
+PROCESS_SETUP = {"python-burst": "from gma.pma import minimize; minimize.set_compiled_burst(False)"}
 COMPONENTS = ("C11", "C33", "C13", "C44", "C66")
 TRANSITION_STEPS = 10
 
@@ -51,14 +60,16 @@ def scene_of(base, name: str, budget: int):
     return sc.with_changes(pma=changes) if changes else sc
 
 
-def launch(sc, packing: Path, out: Path) -> subprocess.Popen:
+def launch(sc, packing: Path, out: Path, setup: str = "") -> subprocess.Popen:
     out.mkdir(parents=True, exist_ok=True)
     scene_file = out / "scene.toml"
     if not scene_file.exists():
         scene_file.write_text(scene_mod.to_toml(sc))
     log = open(out / "compact.log", "a")
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
-    return subprocess.Popen([sys.executable, "-m", "gma.pma", "compact", str(scene_file),
+    entry = (["-c", f"import sys; {setup}; from gma.pma.__main__ import main; "
+              f"sys.argv[0] = 'gma.pma'; sys.exit(main())"] if setup else ["-m", "gma.pma"])
+    return subprocess.Popen([sys.executable, *entry, "compact", str(scene_file),
                              "--packing", str(packing), "--out", str(out / "pma")],
                             cwd=REPO, stdout=log, stderr=subprocess.STDOUT, env=env)
 
@@ -67,7 +78,7 @@ def run_side_by_side(cands: dict, packing: Path) -> dict:
     """{name: (wall s, CPU s, exit code)} of the processes, started together."""
     procs, t0 = {}, time.perf_counter()
     for name, (sc, out) in cands.items():
-        procs[name] = launch(sc, packing, out)
+        procs[name] = launch(sc, packing, out, PROCESS_SETUP.get(name, ""))
         print(f"{name}: started, pid {procs[name].pid}, log {out / 'compact.log'}", flush=True)
     times = {}
     by_pid = {p.pid: n for n, p in procs.items()}
@@ -124,6 +135,16 @@ def compare(a: Path, b: Path, spread: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def records_equal(a: Path, b: Path) -> bool:
+    """steps.csv and tangent.csv of two records equal in every column but the seconds."""
+    for name in ("steps.csv", "tangent.csv"):
+        ta, tb = (pd.read_csv(p / name) for p in (a, b))
+        drop = [c for c in ta.columns if "seconds" in c]
+        if not ta.drop(columns=drop).equals(tb.drop(columns=drop, errors="ignore")):
+            return False
+    return True
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scene", default="scenes/paper.toml")
@@ -164,6 +185,9 @@ def main(argv=None) -> int:
     print(table.to_string(index=False))
     out.mkdir(parents=True, exist_ok=True)
     table.to_csv(out / "paper_study.csv", index=False)
+    if "base" in names and "python-burst" in names:
+        same = records_equal(cands["base"][1] / "pma", cands["python-burst"][1] / "pma")
+        print(f"\nbase and python-burst records equal but the seconds: {same}")
     if len(rows) >= 2:
         spread = seed_spread(a.seeds_glob)
         if spread.empty:

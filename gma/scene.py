@@ -258,6 +258,12 @@ SCHEMA: dict[str, dict[str, Field]] = {
                                    "unjammed floor, slower or unconverged where an increment "
                                    "rearranges the packing (benchmarks/bench_jamming_steps.py).",
                                    _non_negative_int),
+        "lbfgs_memory": Field(int, 10,
+                              "Correction pairs of the L-BFGS phases (gma.pma.minimize). More "
+                              "pairs cost more per iteration (four passes over 22,000 dofs per "
+                              "pair at the paper size) and model the slow collective modes of a "
+                              "packing near jamming better (docs/jamming.md, 'L-BFGS memory').",
+                              _positive_int),
         "first_order": Field(str, "lbfgs",
                              "First-order method of those phases: 'lbfgs' (gma.pma.minimize's own "
                              "L-BFGS), 'scipy-lbfgsb' (scipy's L-BFGS-B, 3-5x dearer per "

@@ -103,11 +103,22 @@ def _moved_beyond(positions, reference, limit2):
     return False
 
 
+def _walls_kernel(x, args):
+    """The Hertz energy and gradient in gma.pma.compiled_lbfgs's kernel form: args = (radii,
+    i0, j0, wall_points, wall_normals, wall_start, wall_members, n_pp, n_pw)."""
+    radii, i0, j0, wall_points, wall_normals, wall_start, wall_members, n_pp, n_pw = args
+    e_pp, e_pw, grad, f_sum, count, _ = _energy_gradient_jit(
+        x, radii, i0, j0, wall_points, wall_normals, wall_start, wall_members, n_pp, n_pw,
+        0.0, 0.0)
+    return e_pp + e_pw, grad, f_sum, count
+
+
 if AVAILABLE:
     _energy_gradient_jit = numba.njit(cache=True, nogil=True, fastmath=False)(_energy_gradient)
     _moved_beyond_jit = numba.njit(cache=True, nogil=True, fastmath=False)(_moved_beyond)
+    walls_kernel = numba.njit(cache=True, nogil=True, fastmath=False)(_walls_kernel)
 else:  # pragma: no cover
-    _energy_gradient_jit = _moved_beyond_jit = None
+    _energy_gradient_jit = _moved_beyond_jit = walls_kernel = None
 
 
 def energy_gradient(x, radii, i0, j0, wall_points, wall_normals, n_pp: float, n_pw: float,

@@ -333,6 +333,11 @@ def _lbfgs_burst(fun, residual, res: MinimizeResult, tol, iterations, x_ref, sto
     blocks spans decades where some contacts have just closed (Hertz: k ~ overlap^1/2), and a
     scalar H0 takes every block's step at the stiffest one's scale.
     """
+    energy = _compiled_energy(fun) if hess is None else None
+    if energy is not None:
+        from gma.pma import compiled_lbfgs
+        return compiled_lbfgs.burst(energy, res, tol, iterations, x_ref, stop, x_scale, memory,
+                                    block, energy_floor, stall)
     stop = tol if stop is None else stop
     scale = float(x_scale) if x_scale else (float(np.max(np.abs(x_ref))) or 1.0)
     x, E, g = res.x.copy(), res.energy, res.grad.copy()
@@ -370,6 +375,29 @@ def _lbfgs_burst(fun, residual, res: MinimizeResult, tol, iterations, x_ref, sto
     res.evaluations += count
     res.fallback_iterations += count
     res.iterations += 1
+
+
+# Whether plain L-BFGS bursts run compiled (gma.pma.compiled_lbfgs) where the energy offers it:
+# the same iterates, bits and evaluations as the Python loop, without its per-iteration
+# overhead.  set_compiled_burst switches it for A/B measurements and tests.
+_compiled_burst = True
+
+
+def set_compiled_burst(on: bool) -> bool:
+    """Run plain L-BFGS bursts compiled (True) or in Python; returns the previous setting."""
+    global _compiled_burst
+    previous, _compiled_burst = _compiled_burst, bool(on)
+    return previous
+
+
+def _compiled_energy(fun):
+    """The CompiledEnergy of fun's system (a bound ``fun`` whose object has compiled_energy()),
+    or None: the burst then runs in Python.  Only with this module's own compiled dot product
+    and recursion (set_dot_product 'own'), so the two loops sum in the same order."""
+    if not (_compiled_burst and _dot_kind == "own" and hasattr(_two_loop, "py_func")):
+        return None
+    getter = getattr(getattr(fun, "__self__", None), "compiled_energy", None)
+    return getter() if getter is not None else None
 
 
 class _Pairs:

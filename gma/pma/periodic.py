@@ -589,11 +589,20 @@ def _energy_gradient_loop(x, radii, i0, j0, shift, n_h, k_h):
     return e, grad, f_sum, count, 0.5 * e_h
 
 
+def _kernel(x, args):
+    """The Hertz energy and gradient in gma.pma.compiled_lbfgs's kernel form: args = (radii,
+    i0, j0, shift, n_h)."""
+    radii, i0, j0, shift, n_h = args
+    e, grad, f_sum, count, _ = _loop(x, radii, i0, j0, shift, n_h, 0.0)
+    return e, grad, f_sum, count
+
+
 try:   # numba is a pinned dependency; the law is gma.hertz's, compiled, not restated
     import numba as _numba
     _law_energy = _numba.njit(hertz.energy)
     _law_force = _numba.njit(hertz.force)
     _loop = _numba.njit(nogil=True)(_energy_gradient_loop)
+    _kernel = _numba.njit(nogil=True)(_kernel)
     COMPILED = True
 except ImportError:  # pragma: no cover
     COMPILED = False
@@ -743,6 +752,26 @@ class PeriodicSystem:
             grad[:, a] = np.bincount(ik, fl[:, a], self.n) - np.bincount(jk, fl[:, a], self.n)
         self._fast = (x.copy(), float(np.mean(hertz.force(self.n_h, gk))) if len(k) else None)
         return float(np.sum(hertz.energy(self.n_h, gk))), grad.ravel()
+
+    def compiled_energy(self):
+        """fun in gma.pma.compiled_lbfgs's form (its L-BFGS bursts then run compiled), or None
+        where this system's fun is not the compiled Hertz one."""
+        if self.backend != "compiled" or type(self).fun is not PeriodicSystem.fun:
+            return None
+        from gma.pma.compiled_lbfgs import CompiledEnergy
+
+        def args():
+            c = np.ascontiguousarray
+            return (c(self.radii, dtype=np.float64), c(self._pairs.i, dtype=np.int64),
+                    c(self._pairs.j, dtype=np.int64), c(self._shift, dtype=np.float64),
+                    float(self.n_h))
+
+        def finish(x_last, f_sum, count, evaluations):
+            self._fast = (x_last, f_sum / count if count else None)
+            self.evaluations += evaluations
+
+        return CompiledEnergy(_kernel, args, lambda: self._ref, (0.5 * self.skin) ** 2,
+                              self.pairs, geometry.force_scale(self.n_h, self.radius), finish)
 
     def hess(self, xf, dofs):
         free = np.asarray(dofs).reshape(self.n, 3).all(axis=1)

@@ -133,6 +133,36 @@ class System:
         self._fast_mean_force = f_sum / count if count else None
         return epp + epw, g.ravel()
 
+    def compiled_energy(self):
+        """fun in gma.pma.compiled_lbfgs's form (its L-BFGS bursts then run compiled), or None
+        where this system's fun is not the compiled Hertz one (the numpy backend, a subclass
+        with its own energy)."""
+        if self.backend != "compiled" or type(self).fun is not System.fun:
+            return None
+        from gma.pma.compiled_lbfgs import CompiledEnergy
+        n_pp, n_pw = float(self.law.n_pp), float(self.law.n_pw)
+
+        def args():
+            start, members = self._wall_lists
+            c = np.ascontiguousarray
+            return (c(self.radii, dtype=np.float64), c(self.nlist.i0, dtype=np.int64),
+                    c(self.nlist.j0, dtype=np.int64), c(self.wall_points, dtype=np.float64),
+                    c(self.wall_normals, dtype=np.float64), c(start, dtype=np.int64),
+                    c(members, dtype=np.int64), n_pp, n_pw)
+
+        def reference():
+            ref = self.nlist.reference
+            return ref if ref is not None and ref.shape == (self.n, 3) else None
+
+        def finish(x_last, f_sum, count, evaluations):
+            self._fast_x = x_last
+            self._fast_mean_force = f_sum / count if count else None
+            self.evaluations += evaluations
+
+        return CompiledEnergy(compiled.walls_kernel, args, reference, (0.5 * self.skin) ** 2,
+                              self.candidates, geometry.force_scale(self.law.n_pp, self.radius),
+                              finish)
+
     def candidates(self, x) -> tuple[np.ndarray, np.ndarray]:
         """The neighbour list's candidate pairs (i0, j0) at positions x (N, 3), rebuilt where a
         particle has moved too far, and with it the wall lists (self._wall_lists)."""

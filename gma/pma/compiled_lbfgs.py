@@ -1,0 +1,259 @@
+"""The L-BFGS burst of gma.pma.minimize with its whole iteration compiled (numba).
+
+``minimize._lbfgs_burst`` spends, at the paper size (22,000 dofs), about as much time in
+Python and numpy's small passes between the energy evaluations (the step, the Armijo test, the
+residual, the pair update, the neighbour list's test) as in the compiled energy itself.  This
+module runs the same iteration, in the same order of floating-point operations, as one
+compiled loop; it returns to Python only to rebuild a neighbour list.  Same evaluations, same
+iterates, same bits (tests/test_compiled_lbfgs.py checks that against the Python burst on
+walled and periodic systems through rebuilds).
+
+The energy comes from a :class:`CompiledEnergy`, which a system offers by its
+``compiled_energy()`` method (gma.pma.system.System, gma.pma.periodic.PeriodicSystem): a
+compiled ``kernel(x (N, 3), args) -> (E, dE/dx (N, 3), force sum, contact count)``, its
+arguments for the current neighbour list, the list's reference positions and rebuild test,
+and the residual's force floor.  The minimiser knows no physics: it only calls these.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+try:
+    import numba
+except ImportError:  # pragma: no cover - numba is a pinned dependency
+    numba = None
+
+AVAILABLE = numba is not None
+
+DONE = 0
+REBUILD = 1
+
+
+@dataclass
+class CompiledEnergy:
+    """What the compiled burst needs of a system (see the module docstring).
+
+    ``kernel``: a numba-compiled kernel(x (N, 3), args) -> (E, grad (N, 3), f_sum, count).
+    ``args()``: its arguments for the current neighbour list.  ``reference()``: the list's
+    reference positions (N, 3), or None where no list is built yet.  ``limit2``: the squared
+    displacement from them beyond which the list is rebuilt.  ``rebuild(x)``: rebuild it at x
+    (N, 3), as the system's own energy call would.  ``force_floor``: the residual's force
+    scale floor (gma.geometry.force_scale).  ``finish(x, f_sum, count, evaluations)``: leave
+    the system as its own energy calls would have (the caches of the last evaluated point and
+    the evaluation count)."""
+
+    kernel: Callable
+    args: Callable
+    reference: Callable
+    limit2: float
+    rebuild: Callable
+    force_floor: float
+    finish: Callable
+
+
+def _residual(g, f_sum, count, force_floor):
+    """gma.geometry.residual of the gradient g (N, 3) with the mean contact force
+    f_sum / count (the force floor where there is no contact)."""
+    m = -np.inf
+    for p in range(g.shape[0]):
+        v = g[p, 0] * g[p, 0] + g[p, 1] * g[p, 1] + g[p, 2] * g[p, 2]
+        if v > m:
+            m = v
+    scale = force_floor
+    if count > 0:
+        mean = abs(f_sum / count)
+        if mean >= force_floor:
+            scale = mean
+    return np.sqrt(m) / scale
+
+
+def _cap(p, max_step, block):
+    """minimize._cap: the largest alpha <= 1 keeping every block's step below max_step."""
+    n = p.shape[0]
+    big = 0.0
+    for i in range(n):
+        a = abs(p[i])
+        if a > big:
+            big = a
+    if big * np.sqrt(block) <= max_step:
+        return 1.0
+    m2 = -np.inf
+    for b0 in range(0, n, block):
+        acc = 0.0
+        for i in range(b0, b0 + block):
+            acc += p[i] * p[i]
+        if acc > m2:
+            m2 = acc
+    m = np.sqrt(m2)
+    return 1.0 if m <= max_step else max_step / m
+
+
+def _keep(ints, floats, head, npairs, count, E, r):
+    """The burst's state into its arrays (see _core)."""
+    ints[0] = head
+    ints[1] = npairs
+    ints[2] = count
+    floats[0] = E
+    floats[1] = r
+
+
+def _core(x, g, d, xn, x_last, S, Y, rho, ints, floats, kernel, args, reference,
+          have_reference, limit2, force_floor, scale, block, stop, floor, iterations, stall,
+          two_loop, dot, moved_beyond):
+    """The burst from (x, g) with the state ints = [head, pairs, evaluations, mark evaluations,
+    pending, evaluations of the pending line search, f_count of the last evaluation] and
+    floats = [E, r, mark r, pending alpha, pending slope, f_sum of the last evaluation]; x, g,
+    d (the pending direction), xn (the trial point) and x_last (the last evaluated point) in
+    place.  Returns DONE or REBUILD (the neighbour list is to be rebuilt at xn before the
+    pending evaluation)."""
+    n = x.shape[0]
+    memory = S.shape[0]
+    n3 = n // 3
+    E = floats[0]
+    r = floats[1]
+    head = ints[0]
+    npairs = ints[1]
+    count = ints[2]
+    while True:
+        if ints[4] == 0:
+            if not (count < iterations and r > stop and E >= floor):
+                break
+            if stall > 0 and count - ints[3] >= stall:
+                if r > 0.1 * floats[2]:
+                    break
+                ints[3] = count
+                floats[2] = r
+            slope = np.nan
+            if npairs > 0:
+                order = np.empty(npairs, dtype=np.int64)
+                for t in range(npairs):
+                    order[t] = (head - 1 - t) % memory
+                dd = two_loop(g, S, Y, rho, order, block)
+                slope = dot(g, dd)
+            if not (np.isfinite(slope) and slope < 0):
+                npairs = 0
+                big = 0.0
+                for i in range(n):
+                    a = abs(g[i])
+                    if a > big:
+                        big = a
+                if big == 0.0:
+                    big = 1.0
+                c = 1e-3 * scale / big
+                dd = np.empty(n)
+                for i in range(n):
+                    dd[i] = -g[i] * c
+                slope = dot(g, dd)
+            for i in range(n):
+                d[i] = dd[i]
+            alpha = _cap(d, 0.25 * scale, block)
+            used = 0
+        else:
+            alpha = floats[3]
+            slope = floats[4]
+            used = ints[5]
+            ints[4] = 0
+        accepted = False
+        En = 0.0
+        gn = g
+        while alpha > 1e-10 and used < iterations - count:
+            for i in range(n):
+                xn[i] = x[i] + alpha * d[i]
+            xn3 = xn.reshape((n3, 3))
+            if not have_reference or moved_beyond(xn3, reference, limit2):
+                _keep(ints, floats, head, npairs, count, E, r)
+                ints[4] = 1
+                ints[5] = used
+                floats[3] = alpha
+                floats[4] = slope
+                return REBUILD
+            En, gn3, f_sum, f_count = kernel(xn3, args)
+            gn = gn3.reshape(n)
+            for i in range(n):
+                x_last[i] = xn[i]
+            floats[5] = f_sum
+            ints[6] = f_count
+            used += 1
+            if np.isfinite(En):
+                if En <= E + 1e-4 * alpha * slope:
+                    accepted = True
+                    break
+                if En - E <= 1e-13 * abs(E):
+                    if _residual(gn3, f_sum, f_count, force_floor) < r:
+                        accepted = True
+                        break
+            alpha *= 0.5
+        count += used
+        if not accepted:
+            if npairs == 0:
+                break
+            npairs = 0
+            continue
+        s = xn - x
+        y = gn - g
+        sy = dot(s, y)
+        if sy > 1e-12 * np.sqrt(dot(s, s) * dot(y, y)):
+            for i in range(n):
+                S[head, i] = s[i]
+                Y[head, i] = y[i]
+            rho[head] = 1.0 / sy
+            head = (head + 1) % memory
+            npairs = min(npairs + 1, memory)
+        for i in range(n):
+            x[i] = xn[i]
+            g[i] = gn[i]
+        E = En
+        r = _residual(gn.reshape((n3, 3)), floats[5], ints[6], force_floor)
+    _keep(ints, floats, head, npairs, count, E, r)
+    return DONE
+
+
+if AVAILABLE:
+    _keep = numba.njit(cache=True, nogil=True)(_keep)
+    _residual = numba.njit(cache=True, nogil=True)(_residual)
+    _cap = numba.njit(cache=True, nogil=True)(_cap)
+    _core = numba.njit(nogil=True)(_core)
+
+
+def burst(energy: CompiledEnergy, res, tol, iterations, x_ref, stop=None, x_scale=None,
+          memory: int = 10, block: int = 3, energy_floor=None, stall: int = 0):
+    """minimize._lbfgs_burst (plain L-BFGS, no preconditioner) on a CompiledEnergy, in place on
+    the MinimizeResult res: the same iterates and evaluations."""
+    from gma.pma import compiled, minimize as mz
+    stop = tol if stop is None else stop
+    scale = float(x_scale) if x_scale else (float(np.max(np.abs(x_ref))) or 1.0)
+    x = np.array(res.x, dtype=float)
+    g = np.array(res.grad, dtype=float)
+    n = len(x)
+    S = np.zeros((memory, n))
+    Y = np.zeros((memory, n))
+    rho = np.zeros(memory)
+    d = np.zeros(n)
+    xn = np.zeros(n)
+    x_last = np.zeros(n)
+    ints = np.zeros(7, dtype=np.int64)
+    floats = np.array([res.energy, res.residual, res.residual, 0.0, 0.0, 0.0])
+    floor = -np.inf if energy_floor is None else float(energy_floor)
+    while True:
+        ref = energy.reference()
+        have = ref is not None
+        status = _core(x, g, d, xn, x_last, S, Y, rho, ints, floats, energy.kernel,
+                       energy.args(), ref if have else np.zeros((1, 3)), have,
+                       float(energy.limit2), float(energy.force_floor), scale, int(block),
+                       float(stop), floor, int(iterations), int(stall), mz._two_loop, mz._dot,
+                       compiled._moved_beyond_jit)
+        if status == DONE:
+            break
+        energy.rebuild(xn.reshape(-1, 3).copy())
+    count = int(ints[2])
+    if count:
+        # the last evaluated point (the last iterate or a rejected trial) in the system's caches
+        energy.finish(x_last.reshape(-1, 3).copy(), float(floats[5]), int(ints[6]), count)
+    res.x, res.energy, res.grad, res.residual = x, float(floats[0]), g, float(floats[1])
+    res.below_floor = res.energy < floor
+    res.evaluations += count
+    res.fallback_iterations += count
+    res.iterations += 1
