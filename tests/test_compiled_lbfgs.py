@@ -124,3 +124,20 @@ def test_the_scenes_lbfgs_memory_reaches_both_bursts_alike(tiny_scene, tiny_pack
     x, make = _walled(tiny_scene, tiny_packing, 0.12, skin=0.05 * tiny_scene.particles.radius)
     _assert_same(*_both(make, x, replace(options, max_iterations=0, first_order_until=1e-12,
                                          first_order_iterations=3000)))
+
+
+def test_the_compiled_residual_and_step_cap_are_numpys_to_the_bit():
+    """The compiled loop sums a row of three as numpy's einsum does; a numpy that summed
+    otherwise would part the two bursts, and this says so first."""
+    from gma.pma import compiled_lbfgs
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        g = rng.standard_normal((2000, 3)) * 10.0 ** rng.uniform(-8, 2, (2000, 1))
+        for mean in (0.3, 1e-12):
+            floor = geometry.force_scale(1e5, 1e-4)
+            assert compiled_lbfgs._residual(g, mean, 1, floor) == \
+                geometry.residual(g, 1e5, 1e-4, np.array([mean]))
+        assert compiled_lbfgs._residual(g, 0.0, 0, floor) == geometry.residual(g, 1e5, 1e-4)
+        p = g.ravel()
+        for max_step in (1e-9, 1e-3, 1e3):
+            assert compiled_lbfgs._cap(p, max_step, 3) == minimize._cap(p, max_step, 3)

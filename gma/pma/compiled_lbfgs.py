@@ -54,12 +54,19 @@ class CompiledEnergy:
     finish: Callable
 
 
+def _row_norm2(a, b, c):
+    """a^2 + b^2 + c^2 summed as numpy's einsum("ij,ij->i") sums a row of three, (a^2 + c^2)
+    + b^2, so that the residual and the step cap are the Python loop's to the bit
+    (tests/test_compiled_lbfgs.py checks it against numpy)."""
+    return (a * a + c * c) + b * b
+
+
 def _residual(g, f_sum, count, force_floor):
     """gma.geometry.residual of the gradient g (N, 3) with the mean contact force
     f_sum / count (the force floor where there is no contact)."""
     m = -np.inf
     for p in range(g.shape[0]):
-        v = g[p, 0] * g[p, 0] + g[p, 1] * g[p, 1] + g[p, 2] * g[p, 2]
+        v = _row_norm2(g[p, 0], g[p, 1], g[p, 2])
         if v > m:
             m = v
     scale = force_floor
@@ -82,9 +89,7 @@ def _cap(p, max_step, block):
         return 1.0
     m2 = -np.inf
     for b0 in range(0, n, block):
-        acc = 0.0
-        for i in range(b0, b0 + block):
-            acc += p[i] * p[i]
+        acc = _row_norm2(p[b0], p[b0 + 1], p[b0 + 2])
         if acc > m2:
             m2 = acc
     m = np.sqrt(m2)
@@ -213,6 +218,7 @@ def _core(x, g, d, xn, x_last, S, Y, rho, ints, floats, kernel, args, reference,
 
 if AVAILABLE:
     _keep = numba.njit(cache=True, nogil=True)(_keep)
+    _row_norm2 = numba.njit(cache=True, nogil=True)(_row_norm2)
     _residual = numba.njit(cache=True, nogil=True)(_residual)
     _cap = numba.njit(cache=True, nogil=True)(_cap)
     _core = numba.njit(nogil=True)(_core)

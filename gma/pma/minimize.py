@@ -333,7 +333,7 @@ def _lbfgs_burst(fun, residual, res: MinimizeResult, tol, iterations, x_ref, sto
     blocks spans decades where some contacts have just closed (Hertz: k ~ overlap^1/2), and a
     scalar H0 takes every block's step at the stiffest one's scale.
     """
-    energy = _compiled_energy(fun) if hess is None else None
+    energy = _compiled_energy(fun) if hess is None and block == 3 else None
     if energy is not None:
         from gma.pma import compiled_lbfgs
         return compiled_lbfgs.burst(energy, res, tol, iterations, x_ref, stop, x_scale, memory,
