@@ -258,6 +258,15 @@ SCHEMA: dict[str, dict[str, Field]] = {
                                    "unjammed floor, slower or unconverged where an increment "
                                    "rearranges the packing (benchmarks/bench_jamming_steps.py).",
                                    _non_negative_int),
+        "newton_stagnation": Field(int, 5,
+                                   "Full Newton steps in a row that may leave the residual above a "
+                                   "tenth of where they started before an L-BFGS burst takes over (to "
+                                   "a hundredth of the residual, within first_order_iterations); 0: "
+                                   "never. Newton hops about a contact at the edge of opening, where "
+                                   "the Hertz stiffness has no bounded derivative: measured on the "
+                                   "periodic paper path's step 0.34, 100 Newton steps not converged "
+                                   "without it, 11 and converged with 5 (docs/jamming.md).",
+                                   _non_negative_int),
         "lbfgs_memory": Field(int, 10,
                               "Correction pairs of the L-BFGS phases (gma.pma.minimize). More "
                               "pairs cost more per iteration (four passes over 22,000 dofs per "

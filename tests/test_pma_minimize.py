@@ -400,3 +400,39 @@ def test_jacobi_lbfgs_takes_a_badly_scaled_quadratic_in_fewer_evaluations():
     whole = minimize(fun, hess, np.zeros(3 * nb), res, 1e-8,
                      replace(options, first_order="lbfgs-hessian"), x_scale=1.0, hess_psd=hess)
     assert whole.converged and whole.fallback_iterations <= 40, whole.fallback_iterations
+
+
+def _stagnating_newton(stagnation: int):
+    """minimize() on an ill-conditioned quadratic (condition number 1e3) with a Hessian 20x too
+    stiff (every Newton step a full one removing 5 % of the error), L-BFGS to a
+    residual of 1e3 first and its budget left over."""
+    w = np.logspace(0, 3, 40)
+
+    def fun(x):
+        return float(w @ (x * x)), 2 * w * x
+
+    def wrong_hess(x, dofs):
+        return sp.diags(40.0 * w[dofs], format="csc")
+
+    options = NewtonOptions(block=1, first_order_until=1e3, first_order_iterations=5000,
+                            max_iterations=200, extrapolate=False, stagnation=stagnation)
+    return minimize(fun, wrong_hess, np.ones(40), lambda x, g: float(np.abs(g).max()), 1e-12,
+                    options)
+
+
+def test_stagnating_newton_hands_over_to_lbfgs():
+    """Full Newton steps that do not lower the residual tenfold in `stagnation` steps give way to
+    an L-BFGS burst (to a hundredth of the residual), which gets the call converged; without
+    the hand-over Newton goes on to max_iterations."""
+    stuck = _stagnating_newton(0)
+    assert not stuck.converged and stuck.iterations == 200
+    r = _stagnating_newton(5)
+    assert r.converged and r.newton_iterations < 60
+    first_phase = _stagnating_newton(10 ** 6).fallback_iterations     # the first burst only
+    assert r.fallback_iterations > first_phase
+
+
+def test_the_scenes_newton_stagnation_reaches_the_minimiser(tiny_scene):
+    assert driver.newton_options(tiny_scene).stagnation == 5
+    sc = tiny_scene.with_changes(pma={"newton_stagnation": 0})
+    assert driver.newton_options(sc, 1e-5, None).stagnation == 0

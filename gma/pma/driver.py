@@ -145,7 +145,7 @@ def newton_options(scene, first_order_until=None, energy_floor=None) -> NewtonOp
     return NewtonOptions(max_iterations=pma.max_iterations,
                          first_order_iterations=pma.first_order_iterations,
                          first_order=pma.first_order, first_order_stall=pma.first_order_stall,
-                         lbfgs_memory=pma.lbfgs_memory,
+                         lbfgs_memory=pma.lbfgs_memory, stagnation=pma.newton_stagnation,
                          first_order_until=first_order_until, energy_floor=energy_floor)
 
 

@@ -704,6 +704,7 @@ class NewtonOptions:
     extrapolate: bool = True           # the secant step past a full Newton step ...
     max_extrapolation: float = 3.0     # ... to at most this alpha
     max_crawl: int = 20                # the crawl and stall stops once the budget is spent
+    stagnation: int = 0                # full Newton steps without a tenfold drop before a burst (0: off)
     energy_floor: float | None = None  # stop below this energy (None: never)
 
     def __post_init__(self):
@@ -712,7 +713,7 @@ class NewtonOptions:
                              f"{list(FIRST_ORDER)}")
         for name in ("max_iterations", "max_failures", "fallback_iterations", "retry_true",
                      "first_order_iterations", "first_order_stall", "max_crawl",
-                     "precondition_every"):
+                     "precondition_every", "stagnation"):
             if getattr(self, name) < 0:
                 raise ValueError(f"NewtonOptions: {name} = {getattr(self, name)!r} is negative")
         for name in ("block", "lbfgs_memory"):
@@ -771,6 +772,7 @@ class _Newton:
         self.short = 0            # consecutive damped steps
         self.budget = 0           # L-BFGS evaluations left
         self.after_budget = []    # residuals of the Newton steps after the L-BFGS budget ran out
+        self.newton_since_burst = []   # residuals after each Newton step since the last burst
 
     def run(self, x0, factor) -> MinimizeResult:
         o, tol = self.o, self.tol
@@ -813,15 +815,17 @@ class _Newton:
         if self.o.extrapolate and alpha == 1.0:
             alpha, xn, En, gn = self.extrapolated(p, slope, alpha, xn, En, gn)
         self.take(xn, En, gn, alpha, fac)
+        self.newton_since_burst.append(res.residual)
         # damped Newton crawling (contacts closing along the step, the jamming
         # transition): back to cheap L-BFGS iterations for two decades of residual
         self.short = self.short + 1 if alpha < 0.25 else 0
         message = self.spent_budget_stop()
         if message:
             return message
-        if self.o.first_order_until is not None and self.short >= 3 and res.residual > self.tol \
-                and self.budget > 0:
+        if self.o.first_order_until is not None and res.residual > self.tol and self.budget > 0 \
+                and (self.short >= 3 or self.stagnant()):
             self.short = 0
+            self.newton_since_burst = []
             used = res.fallback_iterations
             self.first_order(self.budget, max(self.tol, 1e-2 * res.residual))
             self.budget -= res.fallback_iterations - used
@@ -829,6 +833,15 @@ class _Newton:
         if self.callback is not None:
             self.callback(res)
         return ""
+
+    def stagnant(self) -> bool:
+        """Whether the last o.stagnation Newton steps since the last burst have not lowered the
+        residual tenfold: Newton hopping about a contact at the edge of opening (the Hertz
+        stiffness ~ overlap^1/2 has no bounded derivative there), where an L-BFGS burst gets
+        past it."""
+        k = self.o.stagnation
+        h = self.newton_since_burst
+        return bool(k) and len(h) > k and h[-1] > 0.1 * h[-1 - k]
 
     def direction(self):
         """(p, factor): the Newton direction, zero on the held dofs, and the factor it was
