@@ -56,3 +56,49 @@ def test_singular_matrix_is_none_and_empty_matrix_solves():
 def test_unknown_backend_is_named():
     with pytest.raises(ValueError, match="backend 'mumps'"):
         linalg.factor_symmetric(spd(10), backend="mumps")
+
+
+def _grid_laplacian(m: int):
+    """The periodic 3D grid Laplacian of m^3 nodes, each node a block of three dofs, shifted
+    to positive definite, and the node positions."""
+    idx = np.arange(m ** 3).reshape(m, m, m)
+    r = np.concatenate([idx.ravel()] * 3)
+    c = np.concatenate([np.roll(idx, -1, axis=a).ravel() for a in range(3)])
+    n = m ** 3
+    adj = sp.coo_matrix((np.ones(len(r)), (r, c)), shape=(n, n))
+    adj = adj + adj.T
+    L = sp.diags(np.asarray(adj.sum(axis=1)).ravel() + 0.1) - adj
+    A = sp.kron(L, np.eye(3), format="csc")
+    pts = np.stack(np.unravel_index(np.arange(n), (m, m, m)), axis=1).astype(float)
+    return A, pts
+
+
+def test_nested_dissection_orders_whole_blocks_separators_last():
+    A, pts = _grid_laplacian(10)
+    perm = linalg.nested_dissection(A, pts, leaf=8)
+    assert sorted(perm.tolist()) == list(range(A.shape[0]))
+    blocks = perm.reshape(-1, 3)
+    assert np.array_equal(blocks % 3, np.tile(np.arange(3), (len(pts), 1)))
+    # the last blocks are the first separator: the plane of the first half touching the second
+    # (x = 4 at the median cut, x = 0 across the periodic face)
+    order = blocks[:, 0] // 3
+    last = pts[order[-200:], 0]
+    assert set(np.unique(last).tolist()) <= {0.0, 4.0}
+    with pytest.raises(ValueError, match="blocks of 3"):
+        linalg.nested_dissection(A[:-1, :-1], pts)
+
+
+def test_an_ordered_factorisation_solves_as_the_amd_one():
+    pytest.importorskip("cvxopt")
+    from cvxopt import cholmod
+    A, pts = _grid_laplacian(8)
+    b = np.random.default_rng(3).standard_normal(A.shape[0])
+    x_amd = linalg.factor_symmetric(A).solve(b)
+    cholmod.options["nmethods"] = 1      # the given order only, not AMD's if it fills less
+    try:
+        f = linalg.factor_symmetric(A, points=pts)
+    finally:
+        del cholmod.options["nmethods"]
+    x_nd = f.solve(b)
+    assert np.allclose(A @ x_nd, b, rtol=0, atol=1e-10 * np.abs(b).max())
+    assert np.allclose(x_nd, x_amd, rtol=1e-10, atol=1e-12)

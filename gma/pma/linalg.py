@@ -61,9 +61,53 @@ def default_backend() -> str:
     return "cholmod" if HAVE_CHOLMOD else "superlu"
 
 
-def factor_symmetric(A, need_indefinite: bool = True, backend: str | None = None
-                     ) -> Factorization | None:
-    """Factor the symmetric sparse matrix A (see the module docstring)."""
+ORDERINGS = ("amd", "nested-dissection")
+
+
+def nested_dissection(A, points, block: int = 3, leaf: int = 8) -> np.ndarray:
+    """A fill-reducing elimination order of the dofs of the symmetric sparse A whose dofs come
+    in blocks of ``block``, block b at points[b] (3,): the blocks are halved by the median of
+    their widest coordinate, the blocks of the first half coupled to the second become the
+    separator, ordered after both halves, recursively down to ``leaf`` blocks.
+
+    Why: CHOLMOD as cvxopt bundles it orders by AMD alone (no METIS). On the Hessian of the
+    paper's packing in a periodic cell this order halves the factorisation, and between walls
+    it leaves a fifth less fill (benchmarks/bench_ordering.py). CHOLMOD still compares it with
+    AMD and keeps the one with less fill: on regular grids and at 1,000 spheres that is AMD."""
+    A = sp.csr_matrix(A)
+    nb = A.shape[0] // block
+    points = np.asarray(points, dtype=float)
+    if A.shape[0] != nb * block or len(points) != nb:
+        raise ValueError(f"nested_dissection: {A.shape[0]} dofs are not blocks of {block} at "
+                         f"the {len(points)} points given")
+    coo = A.tocoo()
+    graph = sp.csr_matrix((np.ones(coo.nnz), (coo.row // block, coo.col // block)),
+                          shape=(nb, nb))
+    order: list[np.ndarray] = []
+
+    def split(idx):
+        if len(idx) <= leaf:
+            order.append(idx)
+            return
+        p = points[idx]
+        axis = int(np.argmax(p.max(axis=0) - p.min(axis=0)))
+        idx = idx[np.argsort(p[:, axis], kind="stable")]
+        first, second = idx[:len(idx) // 2], idx[len(idx) // 2:]
+        touches = np.asarray(graph[first][:, second].sum(axis=1)).ravel() != 0
+        split(first[~touches])
+        split(second)
+        order.append(first[touches])
+
+    split(np.arange(nb))
+    blocks = np.concatenate(order)
+    return (block * blocks[:, None] + np.arange(block)).ravel()
+
+
+def factor_symmetric(A, need_indefinite: bool = True, backend: str | None = None,
+                     points=None) -> Factorization | None:
+    """Factor the symmetric sparse matrix A (see the module docstring).  ``points`` (blocks
+    of three dofs, (n / 3, 3)): order the Cholesky by :func:`nested_dissection` of them (where
+    it leaves less fill than AMD); None: AMD."""
     backend = default_backend() if backend is None else backend
     if backend not in BACKENDS:
         raise ValueError(f"factor_symmetric: backend {backend!r}; use one of {BACKENDS}")
@@ -71,13 +115,14 @@ def factor_symmetric(A, need_indefinite: bool = True, backend: str | None = None
         if not HAVE_CHOLMOD:
             raise ValueError("factor_symmetric: backend 'cholmod' needs cvxopt (pip install "
                              "cvxopt, pinned in pyproject.toml)")
-        f = _cholesky(A)
+        f = _cholesky(A, None if points is None or A.shape[0] == 0
+                      else nested_dissection(A, points))
         if f is not None or not need_indefinite:
             return f
     return _superlu(A)
 
 
-def _cholesky(A) -> Factorization | None:
+def _cholesky(A, perm=None) -> Factorization | None:
     n = A.shape[0]
     if n == 0:
         return Factorization(lambda b: np.array(b, dtype=float), 0, np.inf, "cholmod", lambda: 0)
@@ -85,7 +130,8 @@ def _cholesky(A) -> Factorization | None:
     M = _cvx_spmatrix(_cvx_matrix(L.data.astype(float)), _cvx_matrix(L.row.astype(np.int64)),
                       _cvx_matrix(L.col.astype(np.int64)), size=(n, n))
     try:
-        F = _cholmod.symbolic(M, uplo="L")
+        F = (_cholmod.symbolic(M, uplo="L") if perm is None
+             else _cholmod.symbolic(M, uplo="L", p=_cvx_matrix(np.asarray(perm, np.int64))))
         _cholmod.numeric(M, F)
     except ArithmeticError:
         return None

@@ -136,13 +136,15 @@ class Factor:
     """
 
     def __init__(self, H: sp.spmatrix, dofs: np.ndarray, shift: float, extra=None,
-                 need_indefinite: bool = True):
+                 need_indefinite: bool = True, points=None):
+        """``points``: the positions (blocks of three dofs) to order the factorisation by
+        (gma.pma.linalg.nested_dissection); None: AMD."""
         self.dofs = np.array(dofs, dtype=bool, copy=True)
         self.shift = shift
         A = H if shift == 0 else H + shift * sp.eye(H.shape[0], format="csc")
         if extra is not None and np.any(extra):
             A = A + sp.diags(extra, format="csc")
-        self.fact = linalg.factor_symmetric(A, need_indefinite=need_indefinite)
+        self.fact = linalg.factor_symmetric(A, need_indefinite=need_indefinite, points=points)
         if self.fact is None:   # exactly singular, or not positive definite (and not needed)
             self.negative, self.min_pivot_ratio = -1, 0.0
         else:
@@ -167,12 +169,13 @@ class Factor:
 
 
 def factorize(H, dofs, scale: float, shift0: float = 0.0, max_tries: int = 12,
-              extra=None) -> Factor:
+              extra=None, points=None) -> Factor:
     """Factor of H + diag(extra) + mu scale I, the smallest mu in {shift0, 1e-8, 1e-7 ...}
     that makes it positive definite (the last one tried if none does)."""
     mu = shift0
     for tries in range(1, max_tries + 1):
-        f = Factor(H, dofs, mu * scale, extra, need_indefinite=tries == max_tries)
+        f = Factor(H, dofs, mu * scale, extra, need_indefinite=tries == max_tries,
+                   points=points)
         f.tries = tries
         if f.positive_definite:
             f.mu = mu
@@ -180,7 +183,7 @@ def factorize(H, dofs, scale: float, shift0: float = 0.0, max_tries: int = 12,
         mu = 1e-8 if mu == 0 else mu * 10.0
     f.mu = mu
     if f.lu is None:
-        f = Factor(H, dofs, mu * scale + 1.0 * scale, extra)
+        f = Factor(H, dofs, mu * scale + 1.0 * scale, extra, points=points)
         f.mu, f.tries = mu + 1.0, max_tries + 1
     return f
 
@@ -727,16 +730,19 @@ class NewtonOptions:
 
 def minimize(fun, hess, x0, residual, tol: float, options: NewtonOptions = NewtonOptions(), *,
              split=None, hess_psd=None, factor: Factor | None = None, x_scale=None,
-             max_step=None, callback=None) -> MinimizeResult:
+             max_step=None, callback=None, ordering_points=None) -> MinimizeResult:
     """Minimise fun from x0 until residual(x, g) <= tol (see the module docstring).
 
     ``factor``: a factorisation to start from (modified Newton, e.g. the equilibrium Hessian's
     for a probe relaxation).  ``x_scale``: the length that scales the L-BFGS steps (default
     the largest |x| at a burst's start).  ``max_step``: the longest displacement of a block in
     a Newton step (None: no cap).  ``callback(result)`` after every Newton step taken.
+    ``ordering_points(x)``: positions (blocks, 3) to order the Newton factorisations by
+    (nested dissection, gma.pma.linalg); None: AMD.
     """
     return _Newton(fun, hess, residual, tol, options, split=split, hess_psd=hess_psd,
-                   x_scale=x_scale, max_step=max_step, callback=callback).run(x0, factor)
+                   x_scale=x_scale, max_step=max_step, callback=callback,
+                   ordering_points=ordering_points).run(x0, factor)
 
 
 def _first_order_burst(options: NewtonOptions, hess, hess_psd):
@@ -758,8 +764,9 @@ class _Newton:
     """One minimize() call: the problem, its options and what the iterations carry over."""
 
     def __init__(self, fun, hess, residual, tol, options: NewtonOptions, *, split, hess_psd,
-                 x_scale, max_step, callback):
+                 x_scale, max_step, callback, ordering_points=None):
         self.fun, self.hess, self.residual, self.tol, self.o = fun, hess, residual, tol, options
+        self.ordering_points = ordering_points
         self.split, self.hess_psd = split, hess_psd
         self.x_scale, self.max_step, self.callback = x_scale, max_step, callback
         self.burst = _first_order_burst(options, hess, hess_psd)
@@ -885,7 +892,8 @@ class _Newton:
         self.since_true = 0
         if self.hess_psd is None:
             return self.shifted_factor(H, solve, weak)
-        f = Factor(H, solve, 0.0, self.weak_shifts(H, solve, weak), need_indefinite=False)
+        f = Factor(H, solve, 0.0, self.weak_shifts(H, solve, weak), need_indefinite=False,
+                   points=self.points(solve))
         f.mu, f.kind = 0.0, "hessian"
         self.res.factorizations += 1
         if not f.positive_definite:
@@ -898,9 +906,17 @@ class _Newton:
         """factorize's factor of H with the weak blocks' shifts, mu from the current one."""
         extra = self.weak_shifts(H, solve, weak)
         scale = float(np.mean(np.abs(H.diagonal()))) or 1.0
-        fac = factorize(H, solve, scale, shift0=self.mu, extra=extra)
+        fac = factorize(H, solve, scale, shift0=self.mu, extra=extra, points=self.points(solve))
         self.res.factorizations += fac.tries
         return fac
+
+    def points(self, solve):
+        """The ordering positions of the blocks among the solved dofs, or None (AMD)."""
+        if self.ordering_points is None:
+            return None
+        b = self.o.block
+        return np.asarray(self.ordering_points(self.res.x)).reshape(-1, 3)[
+            np.asarray(solve).reshape(-1, b).all(axis=1)]
 
     def weak_shifts(self, H, solve, weak):
         """block_shifts of the weak dofs among the solved ones (None without weak dofs)."""

@@ -486,10 +486,12 @@ _FAILURES = ("not_equilibrium", "hessian_not_positive_definite", "singular", "ne
 
 
 def tangent(x, H, radii, n_h: float, pairs: Pairs | None = None,
-            equilibrium_tol: float = EQUILIBRIUM_TOL, solve_tol: float = SOLVE_TOL) -> Tangent:
+            equilibrium_tol: float = EQUILIBRIUM_TOL, solve_tol: float = SOLVE_TOL,
+            ordering: str = "amd") -> Tangent:
     """The exact tangent C (6, 6) Pa of the packing x (N, 3) in the cell H at an energy
     minimum: the second derivative of the relaxed energy per volume of the cell with
-    respect to the cell's strain (module docstring)."""
+    respect to the cell's strain (module docstring).  ``ordering`` of the Hessian's
+    factorisation (gma.pma.linalg.ORDERINGS)."""
     t0 = time.perf_counter()
     x = np.asarray(x, dtype=float)
     H = np.asarray(H, dtype=float)
@@ -519,12 +521,13 @@ def tangent(x, H, radii, n_h: float, pairs: Pairs | None = None,
     free[pinned] = False
     Hr = hessian(cn, n_h, free=free)
     Xi = sd.xi[free].reshape(-1, 6)
-    fac = linalg.factor_symmetric(Hr, need_indefinite=True)
+    points = wrapped(x, H)[free] if ordering == "nested-dissection" else None
+    fac = linalg.factor_symmetric(Hr, need_indefinite=True, points=points)
     if fac is None:
         flags.append("singular")
         scale = float(np.mean(np.abs(Hr.diagonal()))) or 1.0
         Hs = Hr + TANGENT_SHIFT * scale * sp.eye(Hr.shape[0], format="csc")
-        fac = linalg.factor_symmetric(Hs, need_indefinite=True)
+        fac = linalg.factor_symmetric(Hs, need_indefinite=True, points=points)
     if fac.negative != 0:
         flags.append("hessian_not_positive_definite")
     if fac.min_pivot_ratio < 1e-12 and "singular" not in flags:
@@ -587,6 +590,14 @@ def _energy_gradient_loop(x, radii, i0, j0, shift, n_h, k_h):
         grad[j, 1] -= f * ly
         grad[j, 2] -= f * lz
     return e, grad, f_sum, count, 0.5 * e_h
+
+
+def wrapped(x, H) -> np.ndarray:
+    """Positions x (N, 3) mapped into the cell H (fractional coordinates in [0, 1)), as
+    Cartesian positions: what a geometric ordering of the cell's Hessian bisects."""
+    x = np.asarray(x, dtype=float).reshape(-1, 3)
+    s = x @ np.linalg.inv(np.asarray(H, dtype=float)).T
+    return (s - np.floor(s)) @ np.asarray(H, dtype=float).T
 
 
 def _kernel(x, args):
@@ -657,12 +668,16 @@ class PeriodicSystem:
     BACKENDS = ("compiled", "numpy")
 
     def __init__(self, radii, n_h: float, H, skin: float | None = None,
-                 backend: str | None = None):
+                 backend: str | None = None, ordering: str = "amd"):
         backend = backend or ("compiled" if COMPILED else "numpy")
         if backend not in self.BACKENDS or (backend == "compiled" and not COMPILED):
             raise ValueError(f"PeriodicSystem: backend {backend!r} is not available; use one of "
                              f"{[b for b in self.BACKENDS if b != 'compiled' or COMPILED]}")
+        if ordering not in linalg.ORDERINGS:
+            raise ValueError(f"PeriodicSystem: ordering {ordering!r} is not one of "
+                             f"{list(linalg.ORDERINGS)}")
         self.backend = backend
+        self.ordering = ordering
         self.radii = np.asarray(radii, dtype=float)
         self.n = len(self.radii)
         self.n_h = float(n_h)
@@ -808,15 +823,18 @@ class PeriodicSystem:
         """Minimise the energy at fixed cell from x0 (N, 3) (gma.pma.minimize; x flat).  The
         blocks are the spheres' three dofs (whatever options.block says), a Newton step moves a
         sphere a quarter radius at most, and the L-BFGS steps scale with the radius."""
+        points = ((lambda xf: wrapped(xf, self.H)) if self.ordering == "nested-dissection"
+                  else None)
         return minimize(self.fun, self.hess, np.asarray(x0, dtype=float).ravel(), self.residual,
                         tol, replace(options, block=3), split=self.split,
                         hess_psd=self.hess_psd, factor=factor, x_scale=self.radius,
-                        max_step=0.25 * self.radius)
+                        max_step=0.25 * self.radius, ordering_points=points)
 
     # --- the tangent and measurements ---
 
     def tangent(self, x, **kw) -> Tangent:
         x = np.asarray(x, dtype=float).reshape(self.n, 3)
+        kw.setdefault("ordering", self.ordering)
         return tangent(x, self.H, self.radii, self.n_h, self.pairs(x), **kw)
 
     def measure(self, x) -> dict:

@@ -78,7 +78,8 @@ class PmaPeriodicEngine(PmaEngine):
 
     def _set_box(self, box: Box) -> None:
         if self.system is None:
-            self.system = PeriodicSystem(self.radii, self.law.n_pp, box.A)
+            self.system = PeriodicSystem(self.radii, self.law.n_pp, box.A,
+                                         ordering=self.scene.pma.periodic_ordering)
         else:
             self.system.set_cell(box.A)
         self.box = box
