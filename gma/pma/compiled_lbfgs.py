@@ -1,10 +1,10 @@
 """The L-BFGS burst of gma.pma.minimize with its whole iteration compiled (numba).
 
-``minimize._lbfgs_burst`` spends, at the paper size (22,000 dofs), about as much time in
-Python and numpy's small passes between the energy evaluations (the step, the Armijo test, the
-residual, the pair update, the neighbour list's test) as in the compiled energy itself.  This
-module runs the same iteration, in the same order of floating-point operations, as one
-compiled loop; it returns to Python only to rebuild a neighbour list.  Same evaluations, same
+``minimize._lbfgs_burst`` spends part of every iteration in Python and in numpy's small passes
+between the energy evaluations (the step, the Armijo test, the residual, the pair update, the
+neighbour list's test; what that costs at the paper size: docs/jamming.md).  This module runs
+the same iteration, in the same order of floating-point operations, as one compiled loop; it
+returns to Python only to rebuild a neighbour list.  Same evaluations, same
 iterates, same bits (tests/test_compiled_lbfgs.py checks that against the Python burst on
 walled and periodic systems through rebuilds).
 
