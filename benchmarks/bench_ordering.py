@@ -66,7 +66,8 @@ def measure(H, points, repeat: int):
                 cholmod.options["nmethods"] = 1
             try:
                 t = time.perf_counter()
-                f = linalg.factor_symmetric(H, points=pts)
+                f = linalg.factor_symmetric(
+                    H, order=None if pts is None else linalg.nested_dissection(H, pts))
                 seconds.append(time.perf_counter() - t)
             finally:
                 cholmod.options.pop("nmethods", None)

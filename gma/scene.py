@@ -264,18 +264,19 @@ SCHEMA: dict[str, dict[str, Field]] = {
                                    "a hundredth of the residual, within first_order_iterations); 0: "
                                    "never. Newton hops about a contact at the edge of opening, where "
                                    "the Hertz stiffness has no bounded derivative: measured on the "
-                                   "periodic paper path's step 0.34, 100 Newton steps not converged "
-                                   "without it, 11 and converged with 5 (docs/jamming.md).",
+                                   "periodic paper path's step 0.34 (one start, so no interval), "
+                                   "100 Newton steps not converged without it, 11 and converged "
+                                   "with 5 (docs/jamming.md).",
                                    _non_negative_int),
         "periodic_ordering": Field(str, "nested-dissection",
                                    "Elimination order of the Cholesky factorisations (Newton "
                                    "steps, tangents) in a periodic cell: 'nested-dissection' "
                                    "(geometric, on the positions wrapped into the cell; gma.pma."
                                    "linalg.nested_dissection) or 'amd' (CHOLMOD's own). Measured on "
-                                   "a paper-size periodic Hessian: 0.93 s against 1.62 s a "
-                                   "factorisation, the ordering included; between walls 0.37 "
-                                   "against 0.44 s, and the walled engine keeps AMD "
-                                   "(benchmarks/bench_ordering.py).",
+                                   "a paper-size periodic Hessian (one matrix, the median of three "
+                                   "factorisations each): 0.93 s against 1.62 s a factorisation, "
+                                   "the ordering included; between walls 0.37 against 0.44 s, and "
+                                   "the walled engine keeps AMD (benchmarks/bench_ordering.py).",
                                    _one_of(("nested-dissection", "amd"))),
         "lbfgs_memory": Field(int, 10,
                               "Correction pairs of the L-BFGS phases (gma.pma.minimize). More "

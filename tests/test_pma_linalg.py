@@ -96,7 +96,7 @@ def test_an_ordered_factorisation_solves_as_the_amd_one():
     x_amd = linalg.factor_symmetric(A).solve(b)
     cholmod.options["nmethods"] = 1      # the given order only, not AMD's if it fills less
     try:
-        f = linalg.factor_symmetric(A, points=pts)
+        f = linalg.factor_symmetric(A, order=linalg.nested_dissection(A, pts))
     finally:
         del cholmod.options["nmethods"]
     x_nd = f.solve(b)

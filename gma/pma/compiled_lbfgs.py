@@ -77,15 +77,20 @@ def _residual(g, f_sum, count, force_floor):
     return np.sqrt(m) / scale
 
 
+def _max_abs(v):
+    """The largest |v_i| of a flat array (0 for an empty one)."""
+    big = 0.0
+    for i in range(v.shape[0]):
+        a = abs(v[i])
+        if a > big:
+            big = a
+    return big
+
+
 def _cap(p, max_step, block):
     """minimize._cap: the largest alpha <= 1 keeping every block's step below max_step."""
     n = p.shape[0]
-    big = 0.0
-    for i in range(n):
-        a = abs(p[i])
-        if a > big:
-            big = a
-    if big * np.sqrt(block) <= max_step:
+    if _max_abs(p) * np.sqrt(block) <= max_step:
         return 1.0
     m2 = -np.inf
     for b0 in range(0, n, block):
@@ -140,11 +145,7 @@ def _core(x, g, d, xn, x_last, S, Y, rho, ints, floats, kernel, args, reference,
                 slope = dot(g, dd)
             if not (np.isfinite(slope) and slope < 0):
                 npairs = 0
-                big = 0.0
-                for i in range(n):
-                    a = abs(g[i])
-                    if a > big:
-                        big = a
+                big = _max_abs(g)
                 if big == 0.0:
                     big = 1.0
                 c = 1e-3 * scale / big
@@ -219,6 +220,7 @@ def _core(x, g, d, xn, x_last, S, Y, rho, ints, floats, kernel, args, reference,
 if AVAILABLE:
     _keep = numba.njit(cache=True, nogil=True)(_keep)
     _row_norm2 = numba.njit(cache=True, nogil=True)(_row_norm2)
+    _max_abs = numba.njit(cache=True, nogil=True)(_max_abs)
     _residual = numba.njit(cache=True, nogil=True)(_residual)
     _cap = numba.njit(cache=True, nogil=True)(_cap)
     _core = numba.njit(nogil=True)(_core)

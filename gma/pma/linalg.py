@@ -104,10 +104,10 @@ def nested_dissection(A, points, block: int = 3, leaf: int = 8) -> np.ndarray:
 
 
 def factor_symmetric(A, need_indefinite: bool = True, backend: str | None = None,
-                     points=None) -> Factorization | None:
-    """Factor the symmetric sparse matrix A (see the module docstring).  ``points`` (blocks
-    of three dofs, (n / 3, 3)): order the Cholesky by :func:`nested_dissection` of them (where
-    it leaves less fill than AMD); None: AMD."""
+                     order=None) -> Factorization | None:
+    """Factor the symmetric sparse matrix A (see the module docstring).  ``order``: an
+    elimination order of its dofs (e.g. :func:`nested_dissection`'s) for the Cholesky, which
+    CHOLMOD keeps where it fills less than AMD; None: AMD."""
     backend = default_backend() if backend is None else backend
     if backend not in BACKENDS:
         raise ValueError(f"factor_symmetric: backend {backend!r}; use one of {BACKENDS}")
@@ -115,8 +115,7 @@ def factor_symmetric(A, need_indefinite: bool = True, backend: str | None = None
         if not HAVE_CHOLMOD:
             raise ValueError("factor_symmetric: backend 'cholmod' needs cvxopt (pip install "
                              "cvxopt, pinned in pyproject.toml)")
-        f = _cholesky(A, None if points is None or A.shape[0] == 0
-                      else nested_dissection(A, points))
+        f = _cholesky(A, None if order is None or A.shape[0] == 0 else order)
         if f is not None or not need_indefinite:
             return f
     return _superlu(A)

@@ -136,15 +136,15 @@ class Factor:
     """
 
     def __init__(self, H: sp.spmatrix, dofs: np.ndarray, shift: float, extra=None,
-                 need_indefinite: bool = True, points=None):
-        """``points``: the positions (blocks of three dofs) to order the factorisation by
-        (gma.pma.linalg.nested_dissection); None: AMD."""
+                 need_indefinite: bool = True, order=None):
+        """``order``: an elimination order of H's dofs (gma.pma.linalg.factor_symmetric);
+        None: AMD."""
         self.dofs = np.array(dofs, dtype=bool, copy=True)
         self.shift = shift
         A = H if shift == 0 else H + shift * sp.eye(H.shape[0], format="csc")
         if extra is not None and np.any(extra):
             A = A + sp.diags(extra, format="csc")
-        self.fact = linalg.factor_symmetric(A, need_indefinite=need_indefinite, points=points)
+        self.fact = linalg.factor_symmetric(A, need_indefinite=need_indefinite, order=order)
         if self.fact is None:   # exactly singular, or not positive definite (and not needed)
             self.negative, self.min_pivot_ratio = -1, 0.0
         else:
@@ -169,13 +169,12 @@ class Factor:
 
 
 def factorize(H, dofs, scale: float, shift0: float = 0.0, max_tries: int = 12,
-              extra=None, points=None) -> Factor:
+              extra=None, order=None) -> Factor:
     """Factor of H + diag(extra) + mu scale I, the smallest mu in {shift0, 1e-8, 1e-7 ...}
     that makes it positive definite (the last one tried if none does)."""
     mu = shift0
     for tries in range(1, max_tries + 1):
-        f = Factor(H, dofs, mu * scale, extra, need_indefinite=tries == max_tries,
-                   points=points)
+        f = Factor(H, dofs, mu * scale, extra, need_indefinite=tries == max_tries, order=order)
         f.tries = tries
         if f.positive_definite:
             f.mu = mu
@@ -183,7 +182,7 @@ def factorize(H, dofs, scale: float, shift0: float = 0.0, max_tries: int = 12,
         mu = 1e-8 if mu == 0 else mu * 10.0
     f.mu = mu
     if f.lu is None:
-        f = Factor(H, dofs, mu * scale + 1.0 * scale, extra, points=points)
+        f = Factor(H, dofs, mu * scale + 1.0 * scale, extra, order=order)
         f.mu, f.tries = mu + 1.0, max_tries + 1
     return f
 
@@ -893,7 +892,7 @@ class _Newton:
         if self.hess_psd is None:
             return self.shifted_factor(H, solve, weak)
         f = Factor(H, solve, 0.0, self.weak_shifts(H, solve, weak), need_indefinite=False,
-                   points=self.points(solve))
+                   order=self.order(H, solve))
         f.mu, f.kind = 0.0, "hessian"
         self.res.factorizations += 1
         if not f.positive_definite:
@@ -906,17 +905,20 @@ class _Newton:
         """factorize's factor of H with the weak blocks' shifts, mu from the current one."""
         extra = self.weak_shifts(H, solve, weak)
         scale = float(np.mean(np.abs(H.diagonal()))) or 1.0
-        fac = factorize(H, solve, scale, shift0=self.mu, extra=extra, points=self.points(solve))
+        fac = factorize(H, solve, scale, shift0=self.mu, extra=extra, order=self.order(H, solve))
         self.res.factorizations += fac.tries
         return fac
 
-    def points(self, solve):
-        """The ordering positions of the blocks among the solved dofs, or None (AMD)."""
+    def order(self, H, solve):
+        """The nested-dissection order of H (the Hessian over the solved dofs) by the ordering
+        positions of their blocks, once for all of a factorisation's shifted retries (a shift
+        does not change the pattern); None without ordering positions (AMD)."""
         if self.ordering_points is None:
             return None
         b = self.o.block
-        return np.asarray(self.ordering_points(self.res.x)).reshape(-1, 3)[
+        points = np.asarray(self.ordering_points(self.res.x)).reshape(-1, 3)[
             np.asarray(solve).reshape(-1, b).all(axis=1)]
+        return linalg.nested_dissection(H, points, block=b)
 
     def weak_shifts(self, H, solve, weak):
         """block_shifts of the weak dofs among the solved ones (None without weak dofs)."""

@@ -521,13 +521,14 @@ def tangent(x, H, radii, n_h: float, pairs: Pairs | None = None,
     free[pinned] = False
     Hr = hessian(cn, n_h, free=free)
     Xi = sd.xi[free].reshape(-1, 6)
-    points = wrapped(x, H)[free] if ordering == "nested-dissection" else None
-    fac = linalg.factor_symmetric(Hr, need_indefinite=True, points=points)
+    order = (linalg.nested_dissection(Hr, wrapped(x, H)[free]) if ordering == "nested-dissection"
+             and Hr.shape[0] else None)
+    fac = linalg.factor_symmetric(Hr, need_indefinite=True, order=order)
     if fac is None:
         flags.append("singular")
         scale = float(np.mean(np.abs(Hr.diagonal()))) or 1.0
         Hs = Hr + TANGENT_SHIFT * scale * sp.eye(Hr.shape[0], format="csc")
-        fac = linalg.factor_symmetric(Hs, need_indefinite=True, points=points)
+        fac = linalg.factor_symmetric(Hs, need_indefinite=True, order=order)
     if fac.negative != 0:
         flags.append("hessian_not_positive_definite")
     if fac.min_pivot_ratio < 1e-12 and "singular" not in flags:
