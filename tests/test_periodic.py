@@ -569,3 +569,30 @@ def test_rattlers_match_contact_statistics(packing):
     m = s.measure(x)
     assert m["residual"] < 1e-11 and m["n_contacts"] == len(rec["id1"])
     np.testing.assert_allclose(m["sigma"], s.tangent(x).sigma, rtol=1e-12)
+
+
+@pytest.mark.parametrize("shape", ["cube", "sheared", "two_cells_a_side", "polydisperse"])
+def test_cell_list_pairs_equal_the_k_d_tree_pairs(shape):
+    """The compiled cell list (candidate_pairs) gives the k-d trees' list over the 27 images
+    (tree_pairs), in the same order, with the same image shifts: unwrapped positions in cubic,
+    sheared and narrow cells (two cells of the cutoff a side, where both neighbour cells across
+    a face are the same cell and only the image tells them apart), mono- and polydisperse."""
+    rng = np.random.default_rng({"cube": 1, "sheared": 2, "two_cells_a_side": 3,
+                                 "polydisperse": 4}[shape])
+    n = 40 if shape == "two_cells_a_side" else 700
+    radii = np.full(n, R) * (rng.uniform(0.8, 1.2, n) if shape == "polydisperse" else 1.0)
+    skin = 0.4 * R
+    side = 2.5 * (2 * radii.max() + skin) if shape == "two_cells_a_side" else \
+        (np.sum(4 / 3 * np.pi * radii ** 3) / 0.6) ** (1 / 3)
+    H = np.diag([side, 1.05 * side, 0.95 * side])
+    if shape == "sheared":
+        H[0, 1], H[1, 2], H[0, 2] = 0.25 * side, -0.1 * side, 0.05 * side
+    x = rng.uniform(-0.5, 1.5, (n, 3)) @ H.T          # unwrapped: shifts carry the images
+    ref = P.tree_pairs(x, H, radii, skin)
+    got = P.candidate_pairs(x, H, radii, skin)
+    assert len(ref) > n // 4
+    np.testing.assert_array_equal(got.i, ref.i)
+    np.testing.assert_array_equal(got.j, ref.j)
+    np.testing.assert_array_equal(got.n, ref.n)
+    w = np.floor(P.to_fractional(x, H)).astype(np.int64)
+    assert np.any(got.n != w[got.i] - w[got.j])         # some pairs meet across a face

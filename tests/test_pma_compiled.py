@@ -50,6 +50,78 @@ def test_compiled_energy_and_gradient_equal_the_numpy_kernel(tiny_packing, polyd
     assert f_sum == pytest.approx(f.sum() + fw.sum(), rel=1e-12)
 
 
+def _one_pass_sums(x, radii, i0, j0, shift, law_energy, law_force):
+    """The pair sums as a single loop with a branch per candidate pair makes them, in plain
+    Python floats (IEEE doubles, as the compiled kernels without fastmath): energy, gradient,
+    force sum, contact count."""
+    grad = np.zeros((len(x), 3))
+    e = f_sum = 0.0
+    count = 0
+    for k in range(len(i0)):
+        i, j = int(i0[k]), int(j0[k])
+        l = [float(x[j, a] - x[i, a] + shift[k, a]) for a in range(3)]
+        rs = float(radii[i] + radii[j])
+        d2 = l[0] * l[0] + l[1] * l[1] + l[2] * l[2]
+        if d2 >= rs * rs:
+            continue
+        d = float(np.sqrt(d2))
+        g = rs - d
+        e += law_energy(g)
+        f = law_force(g)
+        f_sum += f
+        count += 1
+        f = f / d
+        for a in range(3):
+            grad[i, a] += f * l[a]
+            grad[j, a] -= f * l[a]
+    return e, grad, f_sum, count
+
+
+@pytest.mark.parametrize("cell", ["walls", "periodic"])
+def test_two_pass_kernels_sum_as_one_pass_with_a_branch(tiny_packing, cell):
+    """The compiled kernels find the contacts in one pass and apply the law in a second (no
+    branch per candidate); their sums are those of one pass with a branch, bit for bit."""
+    from gma import hertz
+    from gma.pma import periodic
+    x, pts, nrm, _ = _sheared_packing(tiny_packing, strain=0.05)
+    radii = np.full(len(x), R) * np.random.default_rng(5).uniform(0.9, 1.1, len(x))
+    if cell == "walls":
+        pairs = kernel.candidate_pairs(x, radii, 0.4 * R)
+        i0, j0, shift = pairs[:, 0], pairs[:, 1], np.zeros((len(pairs), 3))
+        none = np.zeros((0, 3))
+        epp, _, grad, f_sum, count = compiled.energy_gradient(x, radii, i0, j0, none, none,
+                                                              LAW.n_pp, LAW.n_pw)
+        got = (epp, grad, f_sum, count)
+        ref = _one_pass_sums(x, radii, i0, j0, shift, lambda g: g * g * np.sqrt(g),
+                             lambda g: LAW.n_pp * g * np.sqrt(g))
+        ref = (0.4 * LAW.n_pp * ref[0],) + ref[1:]
+    else:
+        H = np.diag(tiny_packing.box) * 0.97
+        pc = periodic.candidate_pairs(x, H, radii, 0.4 * R)
+        i0, j0, shift = pc.i, pc.j, pc.n @ H.T
+        got = periodic.energy_gradient_compiled(x, radii, pc, shift, LAW.n_pp)
+        ref = _one_pass_sums(x, radii, i0, j0, shift, lambda g: hertz.energy(LAW.n_pp, g),
+                             lambda g: hertz.force(LAW.n_pp, g))
+    assert ref[3] > 100 and 0 < ref[3] < len(i0)           # contacts and candidates apart
+    assert got[0] == ref[0] and got[2] == ref[2] and got[3] == ref[3]
+    np.testing.assert_array_equal(got[1], ref[1])
+
+
+@pytest.mark.parametrize("polydisperse", [False, True])
+def test_cell_list_pairs_equal_the_k_d_tree_pairs(tiny_packing, polydisperse):
+    """kernel.candidate_pairs (the compiled cell list) equals kernel.tree_pairs (scipy's
+    cKDTree) pair for pair and in order, on the compressed tiny packing and on spheres spread
+    over a long flat box (one cell across its thin side)."""
+    x, _, _, _ = _sheared_packing(tiny_packing, strain=0.05)
+    rng = np.random.default_rng(8)
+    flat = rng.uniform(0, 1, (400, 3)) * np.array([60 * R, 40 * R, 2.5 * R])
+    for y in (x, flat):
+        radii = np.full(len(y), R) * (rng.uniform(0.8, 1.2, len(y)) if polydisperse else 1.0)
+        ref = kernel.tree_pairs(y, radii, 0.4 * R)
+        assert len(ref) > len(y) // 4
+        np.testing.assert_array_equal(kernel.candidate_pairs(y, radii, 0.4 * R), ref)
+
+
 def test_wall_lists_give_the_sums_over_every_particle_bit_for_bit(tiny_packing):
     """The wall candidates of a configuration, then every particle moved by up to skin / 2
     (the neighbour list's limit): the listed wall loop gives the full loop's energies,

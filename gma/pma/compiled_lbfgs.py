@@ -110,23 +110,72 @@ def _keep(ints, floats, head, npairs, count, E, r):
     floats[1] = r
 
 
-def _core(x, g, d, xn, x_last, S, Y, rho, ints, floats, kernel, args, reference,
+def _trial(xt, x, p, alpha, reference, have_reference, limit2):
+    """xt = x + alpha p, and whether the neighbour list is to be rebuilt at xt: there is none
+    yet, or a particle of xt is more than sqrt(limit2) from its reference position.  The step
+    and gma.pma.compiled's rebuild test (moved_beyond) in one pass over the dofs, with the same
+    arithmetic as the two."""
+    moved = not have_reference
+    for b0 in range(0, x.shape[0], 3):
+        for i in range(b0, b0 + 3):
+            xt[i] = x[i] + alpha * p[i]
+        if not have_reference:
+            continue
+        q = b0 // 3
+        dx = xt[b0] - reference[q, 0]
+        dy = xt[b0 + 1] - reference[q, 1]
+        dz = xt[b0 + 2] - reference[q, 2]
+        if dx * dx + dy * dy + dz * dz > limit2:
+            moved = True
+    return moved
+
+
+def _hand_back(x, xn, g, d, x_last, xc, xt, gc, p, last_accepted, done):
+    """The burst's working arrays into the caller's: x (the iterate), g (its gradient), xn
+    (the trial), d (the pending direction) and, when done, x_last (the last evaluated point:
+    the iterate if its evaluation was accepted, else the trial)."""
+    n = x.shape[0]
+    for i in range(n):
+        a = xc[i]
+        b = xt[i]
+        x[i] = a
+        xn[i] = b
+        g[i] = gc[i]
+        d[i] = p[i]
+    if done:
+        for i in range(n):
+            x_last[i] = x[i] if last_accepted else xn[i]
+
+
+def _core(x, g, d, xn, x_last, S, Y, rho, rows, ints, floats, kernel, args, reference,
           have_reference, limit2, force_floor, scale, block, stop, floor, iterations, stall,
-          two_loop, dot, moved_beyond):
+          two_loop, dot):
     """The burst from (x, g) with the state ints = [head, pairs, evaluations, mark evaluations,
     pending, evaluations of the pending line search, f_count of the last evaluation] and
     floats = [E, r, mark r, pending alpha, pending slope, f_sum of the last evaluation]; x, g,
     d (the pending direction), xn (the trial point) and x_last (the last evaluated point) in
     place.  Returns DONE or REBUILD (the neighbour list is to be rebuilt at xn before the
-    pending evaluation)."""
+    pending evaluation).
+
+    S, Y and rho have one row more than the memory: ``rows`` maps the ring's slots to rows,
+    and its last entry is the spare row into which a new pair is written; kept, it takes its
+    slot's row and the pair it replaces becomes the spare.  So a pair is written once, and a
+    pair the curvature test rejects leaves the ring as it was.  Within the call the iterate
+    and trial swap buffers instead of being copied; _hand_back puts them where the caller
+    expects them on return."""
     n = x.shape[0]
-    memory = S.shape[0]
+    memory = S.shape[0] - 1
     n3 = n // 3
     E = floats[0]
     r = floats[1]
     head = ints[0]
     npairs = ints[1]
     count = ints[2]
+    xc = x            # the iterate
+    xt = xn           # the trial
+    gc = g            # the iterate's gradient
+    p = d             # the direction
+    last_accepted = False
     while True:
         if ints[4] == 0:
             if not (count < iterations and r > stop and E >= floor):
@@ -140,22 +189,20 @@ def _core(x, g, d, xn, x_last, S, Y, rho, ints, floats, kernel, args, reference,
             if npairs > 0:
                 order = np.empty(npairs, dtype=np.int64)
                 for t in range(npairs):
-                    order[t] = (head - 1 - t) % memory
-                dd = two_loop(g, S, Y, rho, order, block)
-                slope = dot(g, dd)
+                    order[t] = rows[(head - 1 - t) % memory]
+                p = two_loop(gc, S, Y, rho, order, block)
+                slope = dot(gc, p)
             if not (np.isfinite(slope) and slope < 0):
                 npairs = 0
-                big = _max_abs(g)
+                big = _max_abs(gc)
                 if big == 0.0:
                     big = 1.0
                 c = 1e-3 * scale / big
-                dd = np.empty(n)
+                p = np.empty(n)
                 for i in range(n):
-                    dd[i] = -g[i] * c
-                slope = dot(g, dd)
-            for i in range(n):
-                d[i] = dd[i]
-            alpha = _cap(d, 0.25 * scale, block)
+                    p[i] = -gc[i] * c
+                slope = dot(gc, p)
+            alpha = _cap(p, 0.25 * scale, block)
             used = 0
         else:
             alpha = floats[3]
@@ -164,25 +211,22 @@ def _core(x, g, d, xn, x_last, S, Y, rho, ints, floats, kernel, args, reference,
             ints[4] = 0
         accepted = False
         En = 0.0
-        gn = g
+        gn = gc
         while alpha > 1e-10 and used < iterations - count:
-            for i in range(n):
-                xn[i] = x[i] + alpha * d[i]
-            xn3 = xn.reshape((n3, 3))
-            if not have_reference or moved_beyond(xn3, reference, limit2):
+            if _trial(xt, xc, p, alpha, reference, have_reference, limit2):
                 _keep(ints, floats, head, npairs, count, E, r)
                 ints[4] = 1
                 ints[5] = used
                 floats[3] = alpha
                 floats[4] = slope
+                _hand_back(x, xn, g, d, x_last, xc, xt, gc, p, last_accepted, False)
                 return REBUILD
-            En, gn3, f_sum, f_count = kernel(xn3, args)
+            En, gn3, f_sum, f_count = kernel(xt.reshape((n3, 3)), args)
             gn = gn3.reshape(n)
-            for i in range(n):
-                x_last[i] = xn[i]
             floats[5] = f_sum
             ints[6] = f_count
             used += 1
+            last_accepted = False
             if np.isfinite(En):
                 if En <= E + 1e-4 * alpha * slope:
                     accepted = True
@@ -198,27 +242,33 @@ def _core(x, g, d, xn, x_last, S, Y, rho, ints, floats, kernel, args, reference,
                 break
             npairs = 0
             continue
-        s = xn - x
-        y = gn - g
+        spare = rows[memory]
+        for i in range(n):
+            S[spare, i] = xt[i] - xc[i]
+            Y[spare, i] = gn[i] - gc[i]
+        s = S[spare]
+        y = Y[spare]
         sy = dot(s, y)
         if sy > 1e-12 * np.sqrt(dot(s, s) * dot(y, y)):
-            for i in range(n):
-                S[head, i] = s[i]
-                Y[head, i] = y[i]
-            rho[head] = 1.0 / sy
+            rho[spare] = 1.0 / sy
+            rows[memory] = rows[head]
+            rows[head] = spare
             head = (head + 1) % memory
             npairs = min(npairs + 1, memory)
-        for i in range(n):
-            x[i] = xn[i]
-            g[i] = gn[i]
+        xc, xt = xt, xc
+        gc = gn
+        last_accepted = True
         E = En
         r = _residual(gn.reshape((n3, 3)), floats[5], ints[6], force_floor)
     _keep(ints, floats, head, npairs, count, E, r)
+    _hand_back(x, xn, g, d, x_last, xc, xt, gc, p, last_accepted, True)
     return DONE
 
 
 if AVAILABLE:
     _keep = numba.njit(cache=True, nogil=True)(_keep)
+    _trial = numba.njit(cache=True, nogil=True)(_trial)
+    _hand_back = numba.njit(cache=True, nogil=True)(_hand_back)
     _row_norm2 = numba.njit(cache=True, nogil=True)(_row_norm2)
     _max_abs = numba.njit(cache=True, nogil=True)(_max_abs)
     _residual = numba.njit(cache=True, nogil=True)(_residual)
@@ -230,15 +280,16 @@ def burst(energy: CompiledEnergy, res, tol, iterations, x_ref, stop=None, x_scal
           memory: int = 10, block: int = 3, energy_floor=None, stall: int = 0):
     """minimize._lbfgs_burst (plain L-BFGS, no preconditioner) on a CompiledEnergy, in place on
     the MinimizeResult res: the same iterates and evaluations."""
-    from gma.pma import compiled, minimize as mz
+    from gma.pma import minimize as mz
     stop = tol if stop is None else stop
     scale = float(x_scale) if x_scale else (float(np.max(np.abs(x_ref))) or 1.0)
     x = np.array(res.x, dtype=float)
     g = np.array(res.grad, dtype=float)
     n = len(x)
-    S = np.zeros((memory, n))
-    Y = np.zeros((memory, n))
-    rho = np.zeros(memory)
+    S = np.zeros((memory + 1, n))
+    Y = np.zeros((memory + 1, n))
+    rho = np.zeros(memory + 1)
+    rows = np.arange(memory + 1, dtype=np.int64)
     d = np.zeros(n)
     xn = np.zeros(n)
     x_last = np.zeros(n)
@@ -248,11 +299,10 @@ def burst(energy: CompiledEnergy, res, tol, iterations, x_ref, stop=None, x_scal
     while True:
         ref = energy.reference()
         have = ref is not None
-        status = _core(x, g, d, xn, x_last, S, Y, rho, ints, floats, energy.kernel,
+        status = _core(x, g, d, xn, x_last, S, Y, rho, rows, ints, floats, energy.kernel,
                        energy.args(), ref if have else np.zeros((1, 3)), have,
                        float(energy.limit2), float(energy.force_floor), scale, int(block),
-                       float(stop), floor, int(iterations), int(stall), mz._two_loop, mz._dot,
-                       compiled._moved_beyond_jit)
+                       float(stop), floor, int(iterations), int(stall), mz._two_loop, mz._dot)
         if status == DONE:
             break
         energy.rebuild(xn.reshape(-1, 3).copy())

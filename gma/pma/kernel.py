@@ -75,7 +75,25 @@ class Law:
 # neighbour search
 
 def candidate_pairs(positions: np.ndarray, radii: np.ndarray, skin: float) -> np.ndarray:
-    """(M, 2) int pairs i < j with |x_j - x_i| < R_i + R_j + skin (cKDTree)."""
+    """(M, 2) int pairs i < j with |x_j - x_i| < R_i + R_j + skin, sorted by (i, j): a
+    compiled cell list (gma.pma.compiled.binned_pairs) where numba is installed, else
+    :func:`tree_pairs`."""
+    from gma.pma import compiled
+    if not compiled.AVAILABLE or len(positions) < 2:
+        return tree_pairs(positions, radii, skin)
+    x = np.asarray(positions, dtype=float)
+    rc = 2.0 * float(np.max(radii)) + float(skin)
+    lo = x.min(axis=0)
+    span = np.maximum(x.max(axis=0) - lo, rc)
+    f = np.minimum((x - lo) / span, 1.0)
+    i, j, _ = compiled.binned_pairs(f, np.zeros_like(f), np.diag(span), radii, skin, rc,
+                                    wrap=False)
+    return np.stack([i, j], axis=1)
+
+
+def tree_pairs(positions: np.ndarray, radii: np.ndarray, skin: float) -> np.ndarray:
+    """:func:`candidate_pairs` by scipy's cKDTree: the reference the cell list is tested
+    against, and the list without numba."""
     if len(positions) < 2:
         return np.zeros((0, 2), dtype=np.int64)
     rmax = float(np.max(radii))

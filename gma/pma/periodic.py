@@ -185,12 +185,32 @@ def _check_cutoff(H, cutoff: float) -> None:
 
 
 def candidate_pairs(x, H, radii, skin: float = 0.0) -> Pairs:
-    """Every pair (i < j, image n) with |x_j - x_i + H n| < R_i + R_j + skin (unique image).
+    """Every pair (i < j, image n) with |x_j - x_i + H n| < R_i + R_j + skin (unique image),
+    sorted by (i, j).
 
     Shifts refer to the positions as given (not wrapped), so a list stays valid while
     the particles move continuously.  Raises ValueError if 2 R_max + skin is above half
-    the smallest cell width (module docstring).
+    the smallest cell width (module docstring).  A compiled cell list
+    (gma.pma.compiled.binned_pairs) where numba is installed, else :func:`tree_pairs`.
     """
+    if not compiled.AVAILABLE:
+        return tree_pairs(x, H, radii, skin)
+    x = np.asarray(x, dtype=float)
+    H = np.asarray(H, dtype=float)
+    radii = np.asarray(radii, dtype=float)
+    if len(x) == 0:
+        return Pairs(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3), np.int64))
+    rc = 2.0 * float(np.max(radii)) + float(skin)
+    _check_cutoff(H, rc)
+    s = to_fractional(x, H)
+    w = np.floor(s)
+    i, j, n = compiled.binned_pairs(s - w, w, H, radii, skin, rc, wrap=True)
+    return Pairs(i, j, n)
+
+
+def tree_pairs(x, H, radii, skin: float = 0.0) -> Pairs:
+    """:func:`candidate_pairs` by k-d trees over the 27 images (scipy's cKDTree): the
+    reference the cell list is tested against, and the list without numba."""
     x = np.asarray(x, dtype=float)
     H = np.asarray(H, dtype=float)
     radii = np.asarray(radii, dtype=float)
@@ -555,26 +575,24 @@ def tangent(x, H, radii, n_h: float, pairs: Pairs | None = None,
 def _energy_gradient_loop(x, radii, i0, j0, shift, n_h, k_h):
     """The Hertz energy, and the gradient, force sum and contact count of the Hertz law, or
     where k_h > 0 of the harmonic surrogate 0.5 k_h g^2 (gma.pma.surrogate), whose energy is
-    the fifth value (0 for Hertz)."""
+    the fifth value (0 for Hertz).  Two passes, as gma.pma.compiled's kernel (the first is
+    compiled._touching_pairs)."""
     harmonic = k_h > 0.0
     n = x.shape[0]
+    touching, separation, found = compiled._touching_pairs(x, radii, i0, j0, shift, True)
     grad = np.zeros((n, 3))
     e = 0.0
     e_h = 0.0
     f_sum = 0.0
-    count = 0
-    for k in range(i0.shape[0]):
+    for t in range(found):
+        k = touching[t]
         i = i0[k]
         j = j0[k]
-        lx = x[j, 0] - x[i, 0] + shift[k, 0]
-        ly = x[j, 1] - x[i, 1] + shift[k, 1]
-        lz = x[j, 2] - x[i, 2] + shift[k, 2]
-        rs = radii[i] + radii[j]
-        d2 = lx * lx + ly * ly + lz * lz
-        if d2 >= rs * rs:
-            continue
-        d = np.sqrt(d2)
-        g = rs - d
+        lx = separation[t, 0]
+        ly = separation[t, 1]
+        lz = separation[t, 2]
+        d = np.sqrt(separation[t, 3])
+        g = radii[i] + radii[j] - d
         e += _law_energy(n_h, g)
         if harmonic:
             e_h += k_h * g * g
@@ -582,7 +600,6 @@ def _energy_gradient_loop(x, radii, i0, j0, shift, n_h, k_h):
         else:
             f = _law_force(n_h, g)
         f_sum += f
-        count += 1
         f = f / d
         grad[i, 0] += f * lx
         grad[i, 1] += f * ly
@@ -590,7 +607,7 @@ def _energy_gradient_loop(x, radii, i0, j0, shift, n_h, k_h):
         grad[j, 0] -= f * lx
         grad[j, 1] -= f * ly
         grad[j, 2] -= f * lz
-    return e, grad, f_sum, count, 0.5 * e_h
+    return e, grad, f_sum, found, 0.5 * e_h
 
 
 def wrapped(x, H) -> np.ndarray:
