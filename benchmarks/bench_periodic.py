@@ -11,7 +11,8 @@ of an evaluation is set by the candidate pairs (density and skin) and the contac
 a random placement at phi = 0.64 has about as many of as a jammed packing (~3 per
 sphere).  Both wall-clock and process CPU rates are given: on a shared machine the CPU
 rate is the figure of the code, the wall rate that of the machine at that moment.  Also
-the Verlet list build and the sparse Hessian assembly, once each.
+the Verlet list build (the compiled cell list, and next to it the k-d trees it replaced) and
+the sparse Hessian assembly, once each.
 """
 from __future__ import annotations
 
@@ -46,6 +47,9 @@ def energy_gradient_rate(scene: str = "paper", phi: float = 0.64, seconds: float
     t = time.perf_counter()
     pairs = periodic.candidate_pairs(x, H, s.radii, s.skin)
     t_list = time.perf_counter() - t
+    t = time.perf_counter()
+    periodic.tree_pairs(x, H, s.radii, s.skin)       # the k-d trees the cell list replaced
+    t_tree = time.perf_counter() - t
     c = s.contacts(x)
     t = time.perf_counter()
     periodic.hessian(c, n_h)
@@ -60,11 +64,12 @@ def energy_gradient_rate(scene: str = "paper", phi: float = 0.64, seconds: float
            "contacts": len(c), "evaluations": count, "evals_per_s_wall": count / wall,
            "evals_per_s_cpu": count / cpu if cpu > 0 else float("nan"),
            "ms_per_eval_cpu": 1e3 * cpu / count, "first_call_s": first,
-           "verlet_build_s": t_list, "hessian_assembly_s": t_hess}
+           "verlet_build_s": t_list, "verlet_tree_s": t_tree, "hessian_assembly_s": t_hess}
     print(f"periodic {scene} N={n} phi={phi:.2f} [{s.backend}]: {out['evals_per_s_cpu']:,.0f} "
           f"energy+gradient evaluations/s CPU ({out['ms_per_eval_cpu']:.2f} ms), "
           f"{out['evals_per_s_wall']:,.0f}/s wall; {len(pairs):,} candidate pairs, "
-          f"{len(c):,} contacts; Verlet build {t_list * 1e3:.0f} ms, Hessian assembly "
+          f"{len(c):,} contacts; Verlet build {t_list * 1e3:.0f} ms (k-d trees "
+          f"{t_tree * 1e3:.0f} ms), Hessian assembly "
           f"{t_hess * 1e3:.0f} ms; first call {first:.2f} s", flush=True)
     return out
 

@@ -6,6 +6,48 @@ engine ``gma.pma``).
 ``gma.record``, ``gma.hertz``, ``gma.conventions``, ``gma.geometry``, ``gma.packing``,
 ``gma.progress``, ``gma.compaction``, ``gma.parallel``, ``gma.yade_process``) use the
 standard library and numpy alone.
+
+Importing gma before numpy fixes the CPU kernels numpy and its BLAS choose at load time
+(:func:`pin_cpu_kernels`), so that a run gives the same numbers on any x86-64 CPU with AVX2.
 """
+import os as _os
+import sys as _sys
 
 __version__ = "0.1.0"
+
+# numpy's AVX-512 code paths, which a CPU without AVX-512 never takes
+NUMPY_AVX512 = ("AVX512F AVX512CD AVX512_KNL AVX512_KNM AVX512_SKX AVX512_CLX AVX512_CNL "
+                "AVX512_ICL AVX512_SPR")
+
+
+def _cpu_flags() -> set:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def pin_cpu_kernels(environ=_os.environ, flags=None) -> dict:
+    """Set, where unset, OPENBLAS_CORETYPE = Haswell (OpenBLAS's AVX2 kernels; only on a CPU
+    with AVX2 and FMA) and NPY_DISABLE_CPU_FEATURES = the AVX-512 family.  Returns what is in
+    effect.  Why: OpenBLAS and numpy pick their kernels by the CPU at load time, and kernels of
+    other vector widths round differently (the last digits of the measured energies, and
+    through the factorisations the path itself); with these pinned, a machine with AVX-512
+    runs the kernels one without it runs.  Effective only before numpy is imported (gma's own
+    entry points import gma first); a value already set is kept, to override the pin."""
+    flags = _cpu_flags() if flags is None else flags
+    if {"avx2", "fma"} <= flags:
+        environ.setdefault("OPENBLAS_CORETYPE", "Haswell")
+    environ.setdefault("NPY_DISABLE_CPU_FEATURES", NUMPY_AVX512)
+    return {"openblas_coretype": environ.get("OPENBLAS_CORETYPE", ""),
+            "numpy_disabled_cpu_features": environ.get("NPY_DISABLE_CPU_FEATURES", ""),
+            "pinned_before_numpy": _NUMPY_WAS_LOADED is False}
+
+
+_NUMPY_WAS_LOADED = "numpy" in _sys.modules
+if not _NUMPY_WAS_LOADED:
+    pin_cpu_kernels()

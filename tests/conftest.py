@@ -1,6 +1,8 @@
 """Shared fixtures.  YADE tests: a missing yade is a skip on a laptop, a failure in CI."""
 from __future__ import annotations
 
+import gma  # noqa: F401  (first: it pins numpy's and OpenBLAS's CPU kernels before they load)
+
 import os
 import shutil
 from pathlib import Path

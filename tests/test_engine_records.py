@@ -31,6 +31,32 @@ def test_tiny_pma_record_equals_the_kept_one_but_the_timings(tiny_scene, tiny_pa
     assert compare_records(RECORDS / "tiny" / "pma", out) == []
 
 
+@pytest.mark.slow
+def test_tiny_pma_record_is_the_same_compiled_for_another_cpu(tiny_scene, tiny_packing,
+                                                              tmp_path):
+    """The same record with numba compiling for a generic x86-64 (SSE2, no FMA) instead of
+    this machine's CPU: no compiled sum depends on the vector width (gma.pma.minimize's
+    _dot_rows), so the kept record holds on any CPU, not only on the kind it was made on."""
+    import os
+    import subprocess
+    import sys
+    from conftest import REPO
+    from gma.fitrun import fit_run_dir
+
+    packing = tmp_path / "packing.npz"
+    tiny_packing.save(packing)
+    out = tmp_path / "pma"
+    env = dict(os.environ, NUMBA_CPU_NAME="generic", NUMBA_CACHE_DIR=str(tmp_path / "cache"),
+               OMP_NUM_THREADS="1")
+    done = subprocess.run([sys.executable, "-m", "gma.pma", "compact",
+                           str(REPO / "scenes" / "tiny.toml"), "--packing",
+                           str(packing), "--out", str(out)], env=env, capture_output=True,
+                          text=True, cwd=REPO)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert fit_run_dir(out) == 0
+    assert compare_records(RECORDS / "tiny" / "pma", out) == []
+
+
 @pytest.mark.yade
 @pytest.mark.slow
 def test_tiny_yade_record_equals_the_kept_one_but_the_timings(tiny_packing, tmp_path):

@@ -119,7 +119,9 @@ def test_fabric_on_positivity_boundary(ab):
     r = F.fit(model.stiffness(p))
     assert r.exact and _err(r, p) < ROUND_TRIP
     assert any(s.startswith("xi=0") for s in r.active)
-    assert r.margin_xi >= 0 and r.margin_xi < 1e-9
+    # on the boundary, to the fit's own feasibility tolerance (the margin of an exact boundary
+    # point is a rounded sum: -2.2e-16 for TI_CORNER on one CPU, 0 on another)
+    assert -F.FEAS_TOL <= r.margin_xi < F.FEAS_TOL
 
 
 def test_infeasible_C_best_feasible_fit():

@@ -24,12 +24,21 @@ SCENE_CHANGES = (("name = \"tiny\"", "name = \"tiny_study\""),
 # YADE (central, h = 1e-4, tolerance 1e-5) against the exact tangent of its own configuration.
 # Documented: the relative (Frobenius) error of central probes at h = 1e-4 stays below 1.4e-3
 # for every mean contact strain >= 1e-3 at the energy noise YADE leaves (docs/notes_fit.md).
-# err_C is the worst single component relative to itself: on this state 1.7-2.6 times the
-# Frobenius figure for every YADE setting of the quick study, hence the factor 3.
-# Measured: err_C 7e-6 to 2e-4; a wrong sign, factor or component order gives order 1.
+# That is what is tested, from the study's per-component errors.  (err_C, the worst single
+# component relative to itself, is no fixed multiple of it: 1.7-2.6 times on one sample of the
+# state, 10 times on another, where C66 is 6 % of C11.)  Measured: 5e-4; a wrong sign, factor
+# or component order gives order 1.
 CENTRAL_ERROR_H1E4 = 1.4e-3
-WORST_COMPONENT_FACTOR = 3.0
-YADE_ERR_C = WORST_COMPONENT_FACTOR * CENTRAL_ERROR_H1E4
+
+
+def _frobenius_error(row, ref) -> float:
+    """||C - C_ref|| / ||C_ref|| over the nine orthotropic components, from a study row's
+    err_<k> (each relative to max(|C_k^ref|, C_FLOOR max |C^ref|), gma.study) and the
+    reference C."""
+    c_ref = np.array([ref[k] for k in study.ORTHO9], dtype=float)
+    denom = np.maximum(np.abs(c_ref), study.C_FLOOR * np.abs(c_ref).max())
+    err = np.array([row[f"err_{k}"] for k in study.ORTHO9]) * denom
+    return float(np.linalg.norm(err) / np.linalg.norm(c_ref))
 
 
 def test_c_errors_are_relative_per_component_with_a_floor():
@@ -124,13 +133,13 @@ def test_quick_study_on_tiny_both_engines_and_the_report(tmp_path, tiny_packing)
     y = t[t["engine"] == "yade"]
     base = y[(y["knob"] == "scheme") & (y["value"] == "central")].iloc[0]
     one = y[(y["knob"] == "scheme") & (y["value"] == "one-sided")].iloc[0]
-    assert base["err_C"] < YADE_ERR_C, base.to_dict()
+    ref = pd.read_csv(tmp_path / "reports" / "tiny_study" / "study_reference.csv")
+    assert _frobenius_error(base, ref.set_index("engine").loc["yade"]) < CENTRAL_ERROR_H1E4
     assert one["iterations"] < base["iterations"]     # half the relaxations
     hess = t[(t["engine"] == "pma") & (t["knob"] == "probes") & (t["value"] == "hessian")]
     assert hess["err_C"].iloc[0] < 1e-6               # the reference itself, 1e-9 vs 1e-11
     pts = pd.read_csv(tmp_path / "reports" / "tiny_study" / "study_points.csv")
     assert pts["step"].nunique() == 1                 # quick: the densest point only
-    ref = pd.read_csv(tmp_path / "reports" / "tiny_study" / "study_reference.csv")
     assert (ref["displacement_R"] < 1e-2).all()      # YADE's state barely moves
 
     rep = subprocess.run([sys.executable, "-m", "analysis", "report", "tiny_study", "--runs",

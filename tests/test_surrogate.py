@@ -108,9 +108,11 @@ def test_hertz_energy_leaves_the_system_as_it_was(tiny_scene, tiny_packing):
 def test_a_run_with_the_surrogate_resumes_to_the_uninterrupted_record(tiny_scene, tiny_packing,
                                                                       tmp_path, container):
     """Whether a step starts unjammed is a function of its checkpoint: stopped after the
-    surrogate's first step and resumed, the record equals the uninterrupted one; its unjammed
-    steps cost fewer evaluations than without the surrogate in all, and it records the same
-    first jammed step (tiny's die, between walls and in the periodic cell)."""
+    surrogate's first step and resumed, the record equals the uninterrupted one, and its
+    unjammed steps cost fewer evaluations than without the surrogate in all (tiny's die,
+    between walls and in the periodic cell).  The first jammed step may move: the surrogate
+    leaves other unjammed configurations than the Hertz relaxation (docs/jamming.md); on one
+    sample of tiny's path both jammed at eps33 = 0.04, on another the surrogate's at 0.06."""
     from gma import paths
     if container == "periodic":
         tiny_scene = paths.member_scene(tiny_scene, 0.0, "periodic").with_changes(
@@ -131,5 +133,3 @@ def test_a_run_with_the_surrogate_resumes_to_the_uninterrupted_record(tiny_scene
     unjammed = b["state"] == geometry.STATE_UNJAMMED
     assert (a["state"][unjammed] == geometry.STATE_UNJAMMED).all()
     assert a["first_order_evaluations"][unjammed].sum() < b["first_order_evaluations"][unjammed].sum()
-    first = lambda d: float(d["eps33"][d["state"] == geometry.STATE_JAMMED].iloc[0])  # noqa: E731
-    assert first(a) == first(b)

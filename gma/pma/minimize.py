@@ -473,6 +473,32 @@ def _two_loop_py(g, S, Y, rho, order, block):
     return -q
 
 
+def _dot_rows(a, b):
+    """a . b of two flat float arrays, summed in eight lanes (element i into lane i mod 8, the
+    tail into lane 0) combined as ((l0 + l1) + (l2 + l3)) + ((l4 + l5) + (l6 + l7)).
+
+    Why this order and not the compiler's: a reduction compiled with fastmath is summed in as
+    many lanes as the CPU's vectors hold, so the same run gave other minima on a machine with
+    512-bit vectors than on one with 256-bit ones (the kept records could not be rerun across
+    them). A fixed order is the same sum on any CPU, and eight independent lanes still let the
+    compiler pack them into vectors."""
+    n = a.shape[0]
+    full = n - n % 8
+    l0 = l1 = l2 = l3 = l4 = l5 = l6 = l7 = 0.0
+    for i in range(0, full, 8):
+        l0 += a[i] * b[i]
+        l1 += a[i + 1] * b[i + 1]
+        l2 += a[i + 2] * b[i + 2]
+        l3 += a[i + 3] * b[i + 3]
+        l4 += a[i + 4] * b[i + 4]
+        l5 += a[i + 5] * b[i + 5]
+        l6 += a[i + 6] * b[i + 6]
+        l7 += a[i + 7] * b[i + 7]
+    for i in range(full, n):
+        l0 += a[i] * b[i]
+    return ((l0 + l1) + (l2 + l3)) + ((l4 + l5) + (l6 + l7))
+
+
 def _first_loop(q, S, Y, rho, order):
     """The recursion's first loop over the pairs ``order`` (newest first), in place on q;
     returns the coefficients alpha."""
@@ -481,10 +507,7 @@ def _first_loop(q, S, Y, rho, order):
     a = np.empty(m)
     for t in range(m):
         k = order[t]
-        acc = 0.0
-        for i in range(n):
-            acc += S[k, i] * q[i]
-        at = rho[k] * acc
+        at = rho[k] * _dot_rows(S[k], q)
         a[t] = at
         for i in range(n):
             q[i] -= at * Y[k, i]
@@ -496,10 +519,7 @@ def _second_loop(q, S, Y, rho, order, a):
     n = q.shape[0]
     for t in range(order.shape[0] - 1, -1, -1):
         k = order[t]
-        acc = 0.0
-        for i in range(n):
-            acc += Y[k, i] * q[i]
-        c = a[t] - rho[k] * acc
+        c = a[t] - rho[k] * _dot_rows(Y[k], q)
         for i in range(n):
             q[i] += c * S[k, i]
 
@@ -524,12 +544,7 @@ def _two_loop_fused(g, S, Y, rho, order, block):
     q = g.copy()
     a = _first_loop(q, S, Y, rho, order)
     k0 = order[0]
-    sy = 0.0
-    yy = 0.0
-    for i in range(n):
-        sy += S[k0, i] * Y[k0, i]
-        yy += Y[k0, i] * Y[k0, i]
-    gamma = sy / yy
+    gamma = _dot_rows(S[k0], Y[k0]) / _dot_rows(Y[k0], Y[k0])
     for i in range(n):
         q[i] *= gamma
     _second_loop(q, S, Y, rho, order, a)
@@ -595,11 +610,8 @@ def hessian_solve(H, rel_shift: float = 1e-4):
 
 
 def _dot_loop(a, b):
-    """a . b of two flat float arrays, in one loop (compiled below)."""
-    acc = 0.0
-    for i in range(a.shape[0]):
-        acc += a[i] * b[i]
-    return acc
+    """a . b of two flat float arrays (compiled below): :func:`_dot_rows` of the two."""
+    return _dot_rows(a, b)
 
 
 def _dot_einsum(a, b) -> float:
@@ -623,14 +635,15 @@ def _dot_blas(a, b) -> float:
 # keeps its threads: 0.32 s against 0.72 s single-threaded on a paper-scale Hessian.)
 try:   # compiled where numba is installed (a pinned dependency): a tenth of the numpy loop's cost
     import numba as _numba
-    # fastmath: the reductions vectorise (without it the fused loops are slower than np.dot)
+    # no fastmath anywhere: its sums depend on the CPU's vector width (_dot_rows)
     # the loops the two recursions share first: the compiled callers bind these names
-    _first_loop = _numba.njit(cache=True, nogil=True, fastmath=True)(_first_loop)
-    _second_loop = _numba.njit(cache=True, nogil=True, fastmath=True)(_second_loop)
-    _descent_held = _numba.njit(cache=True, nogil=True, fastmath=True)(_descent_held)
-    _two_loop = _numba.njit(cache=True, nogil=True, fastmath=True)(_two_loop_fused)
-    _two_loop_h0 = _numba.njit(cache=True, nogil=True, fastmath=True)(_two_loop_h0_fused)
-    _dot_own = _numba.njit(cache=True, nogil=True, fastmath=True)(_dot_loop)
+    _dot_rows = _numba.njit(cache=True, nogil=True)(_dot_rows)
+    _first_loop = _numba.njit(cache=True, nogil=True)(_first_loop)
+    _second_loop = _numba.njit(cache=True, nogil=True)(_second_loop)
+    _descent_held = _numba.njit(cache=True, nogil=True)(_descent_held)
+    _two_loop = _numba.njit(cache=True, nogil=True)(_two_loop_fused)
+    _two_loop_h0 = _numba.njit(cache=True, nogil=True)(_two_loop_h0_fused)
+    _dot_own = _numba.njit(cache=True, nogil=True)(_dot_loop)
 except ImportError:  # pragma: no cover
     _two_loop = _two_loop_py
     _two_loop_h0 = _two_loop_h0_fused
