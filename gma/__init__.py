@@ -48,6 +48,13 @@ def pin_cpu_kernels(environ=_os.environ, flags=None) -> dict:
             "pinned_before_numpy": _NUMPY_WAS_LOADED is False}
 
 
+def cpu_kernels_pinned(environ=_os.environ) -> bool:
+    """Whether OpenBLAS's kernels are pinned in this process (OPENBLAS_CORETYPE set: by
+    :func:`pin_cpu_kernels` before numpy loaded, or by whoever started the process).  When
+    gma is imported after numpy and nobody set it, OpenBLAS has chosen by the CPU."""
+    return bool(environ.get("OPENBLAS_CORETYPE"))
+
+
 _NUMPY_WAS_LOADED = "numpy" in _sys.modules
 if not _NUMPY_WAS_LOADED:
     pin_cpu_kernels()

@@ -37,7 +37,7 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from gma import geometry, record
+from gma import cpu_kernels_pinned, geometry, record
 from gma.progress import format_duration
 
 
@@ -263,6 +263,12 @@ class _Run:
             record.check_scene(self.out, self.scene)   # a scene edited since is refused
             self.log(f"{self.out}: complete already (delete the directory to rerun)")
             return self.out
+        if not cpu_kernels_pinned():
+            self.log(f"{self.engine.name}: note: OpenBLAS chose its kernels by this CPU "
+                     f"(OPENBLAS_CORETYPE is unset: numpy was imported before gma, or the "
+                     f"process was started without it), so this record may differ from one made "
+                     f"on a CPU of another vector width (README: 'The same run on another "
+                     f"machine')")
         self.writer = record.RecordWriter(self.out, self.engine.name, scene=self.scene,
                                           resume=self.options.resume, **self.engine.identity())
         self.engine.attach(self.writer)

@@ -201,3 +201,16 @@ def test_a_complete_record_is_left_alone_and_a_changed_scene_refused(tiny_scene,
     changed = tiny_scene.with_changes(material={"young": 9e9})
     with pytest.raises(record.RecordError, match="scene changed"):
         _run(changed, tiny_packing, out, AffineEngine())
+
+
+def test_a_run_without_pinned_cpu_kernels_says_so(tiny_scene, tiny_packing, tmp_path,
+                                                   monkeypatch):
+    """OPENBLAS_CORETYPE unset (numpy imported before gma, or a process started without it):
+    the run's first lines say that its record may differ on another CPU; pinned, they do not
+    (README, 'The same run on another machine')."""
+    monkeypatch.setenv("OPENBLAS_CORETYPE", "Haswell")
+    pinned = _run(tiny_scene, tiny_packing, tmp_path / "pinned", AffineEngine(), stop_after=0)
+    assert not any("OpenBLAS chose its kernels" in line for line in pinned)
+    monkeypatch.delenv("OPENBLAS_CORETYPE")
+    loose = _run(tiny_scene, tiny_packing, tmp_path / "loose", AffineEngine(), stop_after=0)
+    assert any("OpenBLAS chose its kernels by this CPU" in line for line in loose[:2])
