@@ -478,10 +478,10 @@ def _dot_rows(a, b):
     tail into lane 0) combined as ((l0 + l1) + (l2 + l3)) + ((l4 + l5) + (l6 + l7)).
 
     Why this order and not the compiler's: a reduction compiled with fastmath is summed in as
-    many lanes as the CPU's vectors hold, so the same run gave other minima on a machine with
-    512-bit vectors than on one with 256-bit ones (the kept records could not be rerun across
-    them). A fixed order is the same sum on any CPU, and eight independent lanes still let the
-    compiler pack them into vectors."""
+    many lanes as the CPU's vectors hold, so the same run gave other minima on another CPU
+    (tiny's record differed between numba's native and generic targets on one machine, and the
+    kept records could not be rerun on another machine). A fixed order is the same sum on any
+    CPU; numba's SLP vectorizer, off by default, would pack the eight lanes into vectors."""
     n = a.shape[0]
     full = n - n % 8
     l0 = l1 = l2 = l3 = l4 = l5 = l6 = l7 = 0.0
