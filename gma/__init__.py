@@ -44,8 +44,7 @@ def pin_cpu_kernels(environ=_os.environ, flags=None) -> dict:
         environ.setdefault("OPENBLAS_CORETYPE", "Haswell")
     environ.setdefault("NPY_DISABLE_CPU_FEATURES", NUMPY_AVX512)
     return {"openblas_coretype": environ.get("OPENBLAS_CORETYPE", ""),
-            "numpy_disabled_cpu_features": environ.get("NPY_DISABLE_CPU_FEATURES", ""),
-            "pinned_before_numpy": _NUMPY_WAS_LOADED is False}
+            "numpy_disabled_cpu_features": environ.get("NPY_DISABLE_CPU_FEATURES", "")}
 
 
 def cpu_kernels_pinned(environ=_os.environ) -> bool:

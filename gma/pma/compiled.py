@@ -276,18 +276,19 @@ def _binned_pairs(f, w, H, radii, skin, ncell, wrap):
     return out_i[:total].copy(), out_j[:total].copy(), out_n[:total].copy()
 
 
-def binned_pairs(f, w, H, radii, skin: float, cutoff: float, wrap: bool):
+def binned_pairs(f, w, H, widths, radii, skin: float, cutoff: float, wrap: bool):
     """(i, j, n) of :func:`_binned_pairs` for fractional positions f (N, 3) in [0, 1) with
     integer offsets w (N, 3) (the positions are H (f + w)), the cells as many a side as fit
-    the ``cutoff`` (2 R_max + skin) into the box's widths."""
-    H = np.ascontiguousarray(H, dtype=np.float64)
-    widths = 1.0 / np.linalg.norm(np.linalg.inv(H), axis=1)     # distances between faces
-    ncell = np.maximum(np.floor(widths / float(cutoff)), 1).astype(np.int64)
+    the ``cutoff`` (2 R_max + skin) into the box's ``widths`` (3,), the distances between its
+    opposite faces."""
+    ncell = np.maximum(np.floor(np.asarray(widths, dtype=float) / float(cutoff)), 1)
+    ncell = ncell.astype(np.int64)
     if wrap and np.any(ncell < 2):
         raise ValueError(f"binned_pairs: a periodic cell {widths} wide needs at least two "
                          f"cells of the cutoff {cutoff} a side")
     return _binned_pairs_jit(np.ascontiguousarray(f, dtype=np.float64),
-                             np.ascontiguousarray(w, dtype=np.float64), H,
+                             np.ascontiguousarray(w, dtype=np.float64),
+                             np.ascontiguousarray(H, dtype=np.float64),
                              np.ascontiguousarray(radii, dtype=np.float64), float(skin),
                              ncell, bool(wrap))
 

@@ -40,6 +40,7 @@ from scipy.spatial import cKDTree
 
 from gma import hertz
 from gma.conventions import VOIGT_ORDER
+from gma.pma import compiled
 
 # Names recorded in meta.json (engines_used).
 ENGINE_NAMES = ("hertz_sphere_sphere", "hertz_sphere_wall_plane")
@@ -78,7 +79,6 @@ def candidate_pairs(positions: np.ndarray, radii: np.ndarray, skin: float) -> np
     """(M, 2) int pairs i < j with |x_j - x_i| < R_i + R_j + skin, sorted by (i, j): a
     compiled cell list (gma.pma.compiled.binned_pairs) where numba is installed, else
     :func:`tree_pairs`."""
-    from gma.pma import compiled
     if not compiled.AVAILABLE or len(positions) < 2:
         return tree_pairs(positions, radii, skin)
     x = np.asarray(positions, dtype=float)
@@ -86,7 +86,7 @@ def candidate_pairs(positions: np.ndarray, radii: np.ndarray, skin: float) -> np
     lo = x.min(axis=0)
     span = np.maximum(x.max(axis=0) - lo, rc)
     f = np.minimum((x - lo) / span, 1.0)
-    i, j, _ = compiled.binned_pairs(f, np.zeros_like(f), np.diag(span), radii, skin, rc,
+    i, j, _ = compiled.binned_pairs(f, np.zeros_like(f), np.diag(span), span, radii, skin, rc,
                                     wrap=False)
     return np.stack([i, j], axis=1)
 

@@ -609,11 +609,6 @@ def hessian_solve(H, rel_shift: float = 1e-4):
     return fac.solve
 
 
-def _dot_loop(a, b):
-    """a . b of two flat float arrays (compiled below): :func:`_dot_rows` of the two."""
-    return _dot_rows(a, b)
-
-
 def _dot_einsum(a, b) -> float:
     """a . b without BLAS (numpy's own einsum loop)."""
     return float(np.einsum("i,i->", a, b))
@@ -643,7 +638,7 @@ try:   # compiled where numba is installed (a pinned dependency): a tenth of the
     _descent_held = _numba.njit(cache=True, nogil=True)(_descent_held)
     _two_loop = _numba.njit(cache=True, nogil=True)(_two_loop_fused)
     _two_loop_h0 = _numba.njit(cache=True, nogil=True)(_two_loop_h0_fused)
-    _dot_own = _numba.njit(cache=True, nogil=True)(_dot_loop)
+    _dot_own = _dot_rows
 except ImportError:  # pragma: no cover
     _two_loop = _two_loop_py
     _two_loop_h0 = _two_loop_h0_fused

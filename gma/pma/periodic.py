@@ -204,7 +204,7 @@ def candidate_pairs(x, H, radii, skin: float = 0.0) -> Pairs:
     _check_cutoff(H, rc)
     s = to_fractional(x, H)
     w = np.floor(s)
-    i, j, n = compiled.binned_pairs(s - w, w, H, radii, skin, rc, wrap=True)
+    i, j, n = compiled.binned_pairs(s - w, w, H, cell_widths(H), radii, skin, rc, wrap=True)
     return Pairs(i, j, n)
 
 
