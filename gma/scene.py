@@ -275,8 +275,10 @@ SCHEMA: dict[str, dict[str, Field]] = {
                                    "linalg.nested_dissection) or 'amd' (CHOLMOD's own). Measured on "
                                    "a paper-size periodic Hessian (one matrix, the median of three "
                                    "factorisations each): 0.93 s against 1.62 s a factorisation, "
-                                   "the ordering included; between walls 0.37 against 0.44 s, and "
-                                   "the walled engine keeps AMD (benchmarks/bench_ordering.py).",
+                                   "the ordering included (1.16 against 1.86 s on a machine "
+                                   "without AVX-512, two each); between walls 0.37 against 0.44 "
+                                   "s, and the walled engine keeps AMD "
+                                   "(benchmarks/bench_ordering.py).",
                                    _one_of(("nested-dissection", "amd"))),
         "lbfgs_memory": Field(int, 10,
                               "Correction pairs of the L-BFGS phases (gma.pma.minimize). More "
