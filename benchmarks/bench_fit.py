@@ -28,13 +28,13 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-import pandas as pd
-
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
+import gma  # noqa: E402,F401  (before numpy: gma.pin_cpu_kernels)
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
 from gma import fit as F  # noqa: E402
 from gma import model  # noqa: E402
 from gma import fitrun, probes  # noqa: E402

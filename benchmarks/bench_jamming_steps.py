@@ -42,11 +42,11 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
-
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
+import gma  # noqa: E402,F401  (before numpy: gma.pin_cpu_kernels)
+import numpy as np  # noqa: E402
 from gma import scene as scene_mod  # noqa: E402
 from gma.packing import load_packing  # noqa: E402
 from gma.pma import driver, kernel  # noqa: E402

@@ -86,13 +86,13 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
-
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
 import bench_jamming_steps as steps  # noqa: E402
+import gma  # noqa: E402,F401  (before numpy: gma.pin_cpu_kernels)
+import numpy as np  # noqa: E402
 from gma.pma import driver, kernel, surrogate  # noqa: E402
 from gma.pma.system import System  # noqa: E402
 

@@ -18,12 +18,12 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-import scipy.sparse as sp
-
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
+import gma  # noqa: E402,F401  (before numpy: gma.pin_cpu_kernels)
+import numpy as np  # noqa: E402
+import scipy.sparse as sp  # noqa: E402
 from gma import geometry, scene as scene_mod  # noqa: E402
 from gma.packing import load_packing  # noqa: E402
 from gma.pma import driver, kernel, linalg  # noqa: E402

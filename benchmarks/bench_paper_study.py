@@ -34,12 +34,14 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-import pandas as pd
-
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "benchmarks"))
 
+import gma  # noqa: E402,F401  (before numpy: gma.pin_cpu_kernels)
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+from common import TRANSITION_STEPS, path_regimes  # noqa: E402,F401
 from gma import scene as scene_mod  # noqa: E402
 
 # candidate -> its [pma] changes (budget substituted)
@@ -51,7 +53,6 @@ CANDIDATES = {"base": {}, "surrogate": {"unjammed_surrogate": "budget"},
 # record but the seconds)
 PROCESS_SETUP = {"python-burst": "from gma.pma import minimize; minimize.set_compiled_burst(False)"}
 COMPONENTS = ("C11", "C33", "C13", "C44", "C66")
-TRANSITION_STEPS = 10
 
 
 def scene_of(base, name: str, budget: int):
@@ -97,13 +98,13 @@ def run_side_by_side(cands: dict, packing: Path) -> dict:
 def regimes(steps: pd.DataFrame) -> dict:
     """CPU-less split of a record's steps: seconds and L-BFGS evaluations of the unjammed
     steps, the first TRANSITION_STEPS jammed ones, and the rest; the first jammed eps33."""
-    jammed = steps.index[steps["state"] == "jammed"]
-    first = int(jammed[0]) if len(jammed) else len(steps)
-    parts = {"unjammed": steps.iloc[:first], "transition": steps.iloc[first:first + TRANSITION_STEPS],
-             "after": steps.iloc[first + TRANSITION_STEPS:]}
-    out = {"first_jammed_eps33": float(steps["eps33"].iloc[first]) if len(jammed) else np.nan,
+    split = path_regimes(steps)
+    first = split["first"]
+    out = {"first_jammed_eps33": float(steps["eps33"].iloc[first]) if first < len(steps)
+           else np.nan,
            "not_converged": int((steps["state"] == "not_converged").sum())}
-    for k, part in parts.items():
+    for k in ("unjammed", "transition", "after"):
+        part = split[k]
         out[f"{k}_s"] = float(part["seconds"].sum())
         out[f"{k}_evaluations"] = int(part["first_order_evaluations"].sum())
     return out
@@ -136,13 +137,11 @@ def compare(a: Path, b: Path, spread: pd.DataFrame) -> pd.DataFrame:
 
 
 def records_equal(a: Path, b: Path) -> bool:
-    """steps.csv and tangent.csv of two records equal in every column but the seconds."""
-    for name in ("steps.csv", "tangent.csv"):
-        ta, tb = (pd.read_csv(p / name) for p in (a, b))
-        drop = [c for c in ta.columns if "seconds" in c]
-        if not ta.drop(columns=drop).equals(tb.drop(columns=drop, errors="ignore")):
-            return False
-    return True
+    """steps.csv and tangent.csv of two records equal as text in every column but the seconds
+    (tests/record_compare.py's comparison, the one the kept records are held to)."""
+    sys.path.insert(0, str(REPO / "tests"))
+    from record_compare import compare_table
+    return not any(compare_table(a / name, b / name) for name in ("steps.csv", "tangent.csv"))
 
 
 def main(argv=None) -> int:

@@ -21,11 +21,11 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
+import gma  # noqa: E402,F401  (before numpy: gma.pin_cpu_kernels)
+import numpy as np  # noqa: E402
 from gma import hertz, scene as scene_mod  # noqa: E402
 from gma.pma import periodic  # noqa: E402
 

@@ -34,11 +34,11 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
+import gma  # noqa: E402,F401  (before numpy: gma.pin_cpu_kernels)
+import numpy as np  # noqa: E402
 from gma import geometry, scene as scene_mod  # noqa: E402
 from gma.conventions import PROBE_SETS, strain_tensor  # noqa: E402
 from gma.packing import load_packing, packing_for_scene  # noqa: E402

@@ -26,19 +26,20 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-import pandas as pd
-from scipy import stats
-
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "benchmarks"))
 
+import gma  # noqa: E402,F401  (before numpy: gma.pin_cpu_kernels)
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+from scipy import stats  # noqa: E402
+from common import TRANSITION_STEPS, path_regimes  # noqa: E402,F401
 from gma import scene as scene_mod  # noqa: E402
 from gma.pma import driver  # noqa: E402
 
 CANDIDATES = {"base": {}, "memory20": {"lbfgs_memory": 20}, "memory30": {"lbfgs_memory": 30},
               "jacobi": {"first_order": "lbfgs-jacobi"}}
-TRANSITION_STEPS = 10
 
 
 def parse_set(items) -> dict:
@@ -59,14 +60,13 @@ def parse_set(items) -> dict:
 
 def summary(record: Path) -> dict:
     d = pd.read_csv(record / "steps.csv")
-    st = d["state"].tolist()
-    unjammed = [k for k, s in enumerate(st) if s == "unjammed"]
-    j = 1 + unjammed[-1] if unjammed else 0
+    split = path_regimes(d)
+    j = split["first"]
     ev = d["first_order_evaluations"]
     return {"seconds": float(d["seconds"].sum()), "evaluations": int(ev.sum()),
-            "to_first_jammed": int(ev[:j + 1].sum()),
-            "first_ten_jammed": int(ev[j + 1:j + TRANSITION_STEPS].sum()),
-            "rest": int(ev[j + TRANSITION_STEPS:].sum()),
+            "unjammed": int(split["unjammed"]["first_order_evaluations"].sum()),
+            "first_ten_jammed": int(split["transition"]["first_order_evaluations"].sum()),
+            "rest": int(split["after"]["first_order_evaluations"].sum()),
             "newton": int(d["iterations"].sum()), "factorizations": int(d["factorizations"].sum()),
             "not_converged": int((d["state"] == "not_converged").sum()),
             "first_jammed_eps33": float(d["eps33"].iloc[j]) if j < len(d) else np.nan}
@@ -78,7 +78,7 @@ def paired(table: pd.DataFrame, names) -> pd.DataFrame:
     for name in names[1:]:
         other = table[table.candidate == name].set_index("run")
         runs = sorted(set(ref.index) & set(other.index))
-        for col in ("seconds", "evaluations", "to_first_jammed", "first_ten_jammed", "rest",
+        for col in ("seconds", "evaluations", "unjammed", "first_ten_jammed", "rest",
                     "not_converged"):
             a, b = ref.loc[runs, col].astype(float), other.loc[runs, col].astype(float)
             diff = col == "not_converged"

@@ -48,12 +48,12 @@ import os
 import time
 from pathlib import Path
 
-import numpy as np
-
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
+import gma  # noqa: E402,F401  (before numpy: gma.pin_cpu_kernels)
+import numpy as np  # noqa: E402
 from gma import scene as scene_mod  # noqa: E402
 from common import write_csv  # noqa: E402
 

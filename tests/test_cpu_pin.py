@@ -30,3 +30,30 @@ def test_the_test_suite_runs_pinned():
         assert os.environ.get("OPENBLAS_CORETYPE") == "Haswell"
         assert gma.cpu_kernels_pinned()
     assert not gma._NUMPY_WAS_LOADED
+
+
+def test_every_benchmark_imports_gma_before_numpy():
+    """A benchmark that loads numpy (or scipy, pandas: they load numpy) before gma times
+    unpinned kernels, so its in-process figures could differ from the runs' own."""
+    import ast
+    from pathlib import Path
+
+    heavy = {"numpy", "scipy", "pandas", "matplotlib"}
+    in_yade = {"yade_paper.py"}     # runs inside YADE, whose Python has loaded numpy already
+    late = []
+    for path in sorted((Path(__file__).resolve().parent.parent / "benchmarks").glob("*.py")):
+        if path.name in in_yade:
+            continue
+        for node in ast.parse(path.read_text()).body:    # module-level imports, in order
+            if isinstance(node, ast.Import):
+                names = [a.name.split(".")[0] for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                names = [node.module.split(".")[0]]
+            else:
+                continue
+            if "gma" in names:
+                break
+            if heavy & set(names):
+                late.append(f"{path.name}: {names[0]}")
+                break
+    assert late == [], f"import gma first in: {late}"
