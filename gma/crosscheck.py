@@ -53,7 +53,8 @@ def tangent_of_state(contacts_path, scene) -> dict:
     radii = np.asarray(data["radii"], float)
     if "cell" in data:
         from gma.pma.periodic import PeriodicSystem
-        system = PeriodicSystem(radii, law.n_pp, np.asarray(data["cell"], float))
+        system = PeriodicSystem(radii, law.n_pp, np.asarray(data["cell"], float),
+                                ordering=scene.pma.ordering)
 
         def measure(x):
             return system.measure(x)
@@ -64,7 +65,7 @@ def tangent_of_state(contacts_path, scene) -> dict:
     else:
         from gma.pma.system import System
         wp, wn = np.asarray(data["wall_points"], float), np.asarray(data["wall_normals"], float)
-        system = System(radii, law, wp, wn, wp.mean(axis=0))
+        system = System(radii, law, wp, wn, wp.mean(axis=0), ordering=scene.pma.ordering)
         V = float(data["volume"])
 
         def measure(x):

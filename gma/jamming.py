@@ -418,7 +418,7 @@ def locate(run_dir, tol: float = JAMMING_TOL, log=None, write: bool = True,
         radii = np.full(len(x0), sc.particles.radius)
     law = kernel.Law.from_scene(sc)
     A, c = geometry.compaction_box(sc.box0, eps_u)
-    system = System(radii, law, *geometry.walls(A, c), c)
+    system = System(radii, law, *geometry.walls(A, c), c, ordering=sc.pma.ordering)
 
     def relax(system, x, volume):
         # every trial starts from the lower bracket's state, unjammed

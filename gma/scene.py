@@ -268,18 +268,18 @@ SCHEMA: dict[str, dict[str, Field]] = {
                                    "100 Newton steps not converged without it, 11 and converged "
                                    "with 5 (docs/jamming.md).",
                                    _non_negative_int),
-        "periodic_ordering": Field(str, "nested-dissection",
-                                   "Elimination order of the Cholesky factorisations (Newton "
-                                   "steps, tangents) in a periodic cell: 'nested-dissection' "
-                                   "(geometric, on the positions wrapped into the cell; gma.pma."
-                                   "linalg.nested_dissection) or 'amd' (CHOLMOD's own). Measured on "
-                                   "a paper-size periodic Hessian (one matrix, the median of three "
-                                   "factorisations each): 0.93 s against 1.62 s a factorisation, "
-                                   "the ordering included (1.16 against 1.86 s on a machine "
-                                   "without AVX-512, two each); between walls 0.37 against 0.44 "
-                                   "s, and the walled engine keeps AMD "
-                                   "(benchmarks/bench_ordering.py).",
-                                   _one_of(("nested-dissection", "amd"))),
+        "ordering": Field(str, "nested-dissection",
+                          "Elimination order of the Cholesky factorisations (Newton steps, "
+                          "tangents), in either container: 'nested-dissection' (geometric, on the "
+                          "particles' positions, wrapped into the cell where periodic; gma.pma."
+                          "linalg.nested_dissection; CHOLMOD keeps it where it fills less than "
+                          "AMD) or 'amd' (CHOLMOD's own). Measured on paper-size Hessians (the "
+                          "median of two factorisations each, the ordering included; "
+                          "benchmarks/bench_ordering.py): periodic 1.16 against 1.86 s; between "
+                          "walls, on the die path's checkpoints, 0.41 against 0.37 s at eps33 = "
+                          "0.075, 0.43 against 0.48 s at 0.15, 0.48 against 0.69 s at 0.30 and "
+                          "0.47 against 0.72 s at 0.40.",
+                          _one_of(("nested-dissection", "amd"))),
         "lbfgs_memory": Field(int, 10,
                               "Correction pairs of the L-BFGS phases (gma.pma.minimize). More "
                               "pairs cost more per iteration (four passes over 22,000 dofs per "
@@ -467,6 +467,26 @@ class Scene:
         return from_dict(data, source=self.source)
 
 
+# Keys that were renamed: (section, old key) -> new key.  The old name is still read (the
+# scenes in records made before are written with it) as the new one.
+RENAMED = {("pma", "periodic_ordering"): "ordering"}
+
+
+def _renamed_keys(section: str, given: dict) -> dict:
+    """The section's settings with every renamed key under its new name; SceneError where
+    both names are given with different values."""
+    out = dict(given)
+    for (sec, old), new in RENAMED.items():
+        if sec != section or old not in out:
+            continue
+        value = out.pop(old)
+        if new in out and out[new] != value:
+            raise SceneError(f"{section}.{old} = {value!r} and {section}.{new} = {out[new]!r}: "
+                             f"{old} is the old name of {new}; keep {new} alone")
+        out.setdefault(new, value)
+    return out
+
+
 def from_dict(data: Any, source: str = "<dict>") -> Scene:
     """Validate a parsed TOML document and return the Scene.  Raises SceneError."""
     if not isinstance(data, dict):
@@ -480,6 +500,7 @@ def from_dict(data: Any, source: str = "<dict>") -> Scene:
         given = data.get(section, {})
         if not isinstance(given, dict):
             raise SceneError(f"[{section}] = {given!r}: expected a table of settings")
+        given = _renamed_keys(section, given)
         for key in given:
             if key not in fields:
                 raise SceneError(f"{section}.{key}: unknown key{_closest(key, fields)}; "

@@ -94,7 +94,7 @@ def pma_shear_probes(run_dir, step: int, sc, names, log=None) -> tuple[list, obj
     x = driver.load_checkpoint(run_dir / "state" / f"step_{step:04d}.npz")
     law = kernel.Law.from_scene(sc)
     A, c, pts, nrm = driver.scene_die(sc, eps)
-    system = System(radii, law, pts, nrm, c)
+    system = System(radii, law, pts, nrm, c, ordering=sc.pma.ordering)
     V = geometry.volume(A)
     tan = system.tangent(x, V, mode)
     E0 = sum(kernel.energies(system.contacts(x), law))

@@ -208,7 +208,7 @@ def reference(scene, positions, eps33: float, log=print) -> dict:
     law = kernel.Law.from_scene(scene)
     A, c, pts, nrm = scene_die(scene, eps33)
     R = scene.particles.radius
-    system = System(np.full(len(positions), R), law, pts, nrm, c)
+    system = System(np.full(len(positions), R), law, pts, nrm, c, ordering=scene.pma.ordering)
     x0 = np.asarray(positions, dtype=float)
     e0 = sum(kernel.energies(system.contacts(x0), law))
     r = system.relax(x0, REFERENCE_TOLERANCE)
@@ -327,7 +327,7 @@ class PmaPoint:
         self.law = kernel.Law.from_scene(scene)
         self.A, self.c, pts, nrm = scene_die(scene, eps33)
         self.system = System(np.full(len(self.x), scene.particles.radius), self.law, pts, nrm,
-                             self.c)
+                             self.c, ordering=scene.pma.ordering)
         self.V = geometry.volume(self.A)
         m = self.system.measure(self.x, self.V)
         self.E0, self.sigma = m["energy"], m["sigma"]

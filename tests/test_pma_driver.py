@@ -462,3 +462,43 @@ def test_one_sided_probes_need_the_walls_shear_stress(tiny_run, tiny_scene):
     # in slide mode the box does not shear, so the walls' shear stress does no work
     slide, _ = fitrun._probe_point(rows, st, "one-sided", 1e-12, contacts, "slide")
     np.testing.assert_allclose(slide.C, without.C, rtol=1e-12, atol=0)
+
+
+def test_walled_tangent_and_newton_are_the_same_with_either_ordering(tiny_run, tiny_scene):
+    """pma.ordering changes only the elimination order of the factorisations: the exact
+    tangent of the last probe point and a Newton relaxation of a perturbed state agree with
+    AMD's to round-off, the nested dissection forced (CHOLMOD otherwise keeps AMD where it
+    fills less, as at tiny's size).  Forced, a factorisation given no order fails, so this
+    also shows that the order reaches the tangent's and the Newton steps' factorisations."""
+    pytest.importorskip("cvxopt")
+    from cvxopt import cholmod
+
+    law = kernel.Law.from_scene(tiny_scene)
+    k = len(tiny_scene.compaction_steps()) - 1
+    x = driver.load_checkpoint(tiny_run["dir"] / "state" / f"step_{k:04d}.npz")
+    A, c, pts, nrm = driver.compaction_die(tiny_scene.box0, tiny_scene.compaction_steps()[k])
+    V = geometry.volume(A)
+    x_start = x + 1e-3 * tiny_scene.particles.radius * np.random.default_rng(5).standard_normal(
+        x.shape)
+    out = {}
+    for ordering in ("amd", "nested-dissection"):
+        s = System(tiny_scene_radii(tiny_scene), law, pts, nrm, c, ordering=ordering)
+        if ordering != "amd":
+            cholmod.options["nmethods"] = 1      # the given order only (none given: no method)
+        try:
+            out[ordering] = (s.tangent(x, V),
+                             s.relax(x_start, 1e-10, driver.newton_options(tiny_scene)))
+        finally:
+            cholmod.options.pop("nmethods", None)
+    (ta, ra), (tn, rn) = out["amd"], out["nested-dissection"]
+    assert ta.flags == tn.flags == []
+    np.testing.assert_allclose(tn.hessian, ta.hessian, rtol=0,
+                               atol=1e-9 * np.abs(ta.hessian).max())
+    assert ra.converged and rn.converged and ra.factorizations > 0
+    np.testing.assert_allclose(rn.x, ra.x, rtol=0, atol=1e-9 * tiny_scene.particles.radius)
+
+
+def test_an_unknown_ordering_is_named():
+    with pytest.raises(ValueError, match="ordering 'metis'"):
+        System(np.ones(2), kernel.Law(1.0, 1.0), np.zeros((6, 3)), np.eye(3).repeat(2, 0),
+               np.zeros(3), ordering="metis")

@@ -238,3 +238,17 @@ def test_hash_of_a_shipped_scene_is_pinned():
     old behaviour) must not change it, or every record made before stops resuming."""
     from conftest import REPO
     assert scene_mod.load(REPO / "scenes" / "tiny.toml").hash == "62145201882b458a"
+
+
+def test_a_renamed_key_is_read_under_its_new_name():
+    """pma.periodic_ordering became pma.ordering (both containers): the scenes in records made
+    before still load, to the same scene; both names at different values are refused."""
+    d = base()
+    d["pma"] = {"periodic_ordering": "amd"}
+    old = from_dict(d)
+    d["pma"] = {"ordering": "amd"}
+    new = from_dict(d)
+    assert old.pma.ordering == "amd" and old.hash == new.hash != from_dict(base()).hash
+    d["pma"] = {"periodic_ordering": "amd", "ordering": "nested-dissection"}
+    with pytest.raises(SceneError, match="periodic_ordering.*old name of ordering"):
+        from_dict(d)

@@ -399,7 +399,7 @@ def probe_task(task: dict) -> dict:
         sc = scene_mod.from_dict(task["scene"])
         law = kernel.Law.from_scene(sc)
         pts, nrm = geometry.walls(task["A"], task["c"])
-        system = System(task["radii"], law, pts, nrm, task["c"])
+        system = System(task["radii"], law, pts, nrm, task["c"], ordering=sc.pma.ordering)
         r0 = system.relax(x_eq, sc.pma.tolerance, newton_options(sc))
         keys0 = contact_keys(system.contacts(x_eq))
         cached = (ident, sc, system, r0.factor, keys0)

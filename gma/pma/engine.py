@@ -76,7 +76,8 @@ class PmaEngine:
     def _set_box(self, box: Box) -> None:
         pts, nrm = box.walls()
         if self.system is None:
-            self.system = System(self.radii, self.law, pts, nrm, box.c)
+            self.system = System(self.radii, self.law, pts, nrm, box.c,
+                                 ordering=self.scene.pma.ordering)
         else:
             self.system.set_walls(pts, nrm, box.c)
         self.box = box

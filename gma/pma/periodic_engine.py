@@ -79,7 +79,7 @@ class PmaPeriodicEngine(PmaEngine):
     def _set_box(self, box: Box) -> None:
         if self.system is None:
             self.system = PeriodicSystem(self.radii, self.law.n_pp, box.A,
-                                         ordering=self.scene.pma.periodic_ordering)
+                                         ordering=self.scene.pma.ordering)
         else:
             self.system.set_cell(box.A)
         self.box = box

@@ -57,7 +57,8 @@ class HarmonicSystem(System):
     def __init__(self, system: System, hertz_floor: float,
                  reference_overlap: float = REFERENCE_OVERLAP):
         super().__init__(system.radii, system.law, system.wall_points, system.wall_normals,
-                         system.centre, skin=system.skin, backend="compiled")
+                         system.centre, skin=system.skin, backend="compiled",
+                         ordering=system.ordering)
         root = np.sqrt(reference_overlap * self.radius)
         self.k_pp, self.k_pw = self.law.n_pp * root, self.law.n_pw * root
         self.hertz_floor = float(hertz_floor)

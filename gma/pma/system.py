@@ -14,7 +14,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from gma import geometry
-from gma.pma import compiled, kernel
+from gma.pma import compiled, kernel, linalg
 from gma.pma.minimize import Factor, NewtonOptions, factorize, minimize
 
 # Voigt weights: e_k are tensor components, so d2E/de_k de_l = w_k w_l C_kl V
@@ -59,7 +59,9 @@ class System:
     neighbour list, 0.4 R by default.  ``backend``: 'compiled' (gma.pma.compiled,
     the default where numba is installed) or 'numpy' (gma.pma.kernel) for the
     energy and gradient the minimiser calls; the Hessian, the tangent and the
-    measurements always use gma.pma.kernel.
+    measurements always use gma.pma.kernel.  ``ordering`` (gma.pma.linalg.ORDERINGS) of the
+    Cholesky factorisations of the Newton steps and the tangent: 'amd' (CHOLMOD's own) or
+    'nested-dissection' (by the particles' positions; CHOLMOD keeps it where it fills less).
     """
 
     BACKENDS = ("compiled", "numpy")
@@ -69,7 +71,11 @@ class System:
         return "compiled" if compiled.AVAILABLE else "numpy"
 
     def __init__(self, radii, law: kernel.Law, wall_points, wall_normals, centre, skin=None,
-                 backend: str | None = None):
+                 backend: str | None = None, ordering: str = "amd"):
+        if ordering not in linalg.ORDERINGS:
+            raise ValueError(f"System: ordering {ordering!r} is not one of "
+                             f"{list(linalg.ORDERINGS)}")
+        self.ordering = ordering
         if backend is None:
             backend = self.default_backend()
         if backend not in self.BACKENDS:
@@ -218,7 +224,9 @@ class System:
         return minimize(self.fun, self.hess, np.asarray(x0, dtype=float).ravel(), self.residual,
                         tol, replace(options, block=3), split=self.split,
                         hess_psd=self.hess_psd, factor=factor, x_scale=self.radius,
-                        max_step=0.25 * self.radius)
+                        max_step=0.25 * self.radius,
+                        ordering_points=(lambda xf: xf) if self.ordering == "nested-dissection"
+                        else None)
 
     # --- the exact tangent ---
 
@@ -238,7 +246,9 @@ class System:
                                        self.wall_points, self.wall_normals, shear_mode, ppm, pwm)
         H = kernel.hessian(c, self.law, free=net, pp_mask=ppm, pw_mask=pwm)
         Xi = sd.xi[net].reshape(-1, 6)
-        fac = Factor(H, np.repeat(net, 3), 0.0)
+        order = (linalg.nested_dissection(H, np.asarray(x).reshape(self.n, 3)[net])
+                 if self.ordering == "nested-dissection" else None)
+        fac = Factor(H, np.repeat(net, 3), 0.0, order=order)
         fac.mu = 0.0
         if fac.lu is None:
             # floppy modes left in the network: a tiny Tikhonov shift (their
@@ -246,7 +256,7 @@ class System:
             # makes the solve defined)
             flags.append("singular")
             scale = float(np.mean(np.abs(H.diagonal()))) or 1.0
-            fac = Factor(H, np.repeat(net, 3), TANGENT_SHIFT * scale)
+            fac = Factor(H, np.repeat(net, 3), TANGENT_SHIFT * scale, order=order)
             fac.mu = TANGENT_SHIFT
         if fac.negative != 0:
             flags.append("hessian_not_positive_definite")
