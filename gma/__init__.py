@@ -7,8 +7,9 @@ engine ``gma.pma``).
 ``gma.progress``, ``gma.compaction``, ``gma.parallel``, ``gma.yade_process``) use the
 standard library and numpy alone.
 
-Importing gma before numpy fixes the CPU kernels numpy and its BLAS choose at load time
-(:func:`pin_cpu_kernels`), so that a run gives the same numbers on any x86-64 CPU with AVX2.
+Importing gma before numpy fixes the CPU kernels numpy and its BLAS choose at load time, and
+the BLAS's thread count (:func:`pin_cpu_kernels`), so that a run gives the same numbers on any
+x86-64 CPU with AVX2, whatever its number of cores.
 """
 import os as _os
 import sys as _sys
@@ -33,18 +34,24 @@ def _cpu_flags() -> set:
 
 def pin_cpu_kernels(environ=_os.environ, flags=None) -> dict:
     """Set, where unset, OPENBLAS_CORETYPE = Haswell (OpenBLAS's AVX2 kernels; only on a CPU
-    with AVX2 and FMA) and NPY_DISABLE_CPU_FEATURES = the AVX-512 family.  Returns what is in
-    effect.  Why: OpenBLAS and numpy pick their kernels by the CPU at load time, and kernels of
-    other vector widths round differently (the last digits of the measured energies, and
-    through the factorisations the path itself); with these pinned, a machine with AVX-512
-    runs the kernels one without it runs.  Effective only before numpy is imported (gma's own
-    entry points import gma first); a value already set is kept, to override the pin."""
+    with AVX2 and FMA), NPY_DISABLE_CPU_FEATURES = the AVX-512 family and OPENBLAS_NUM_THREADS
+    = 1.  Returns what is in effect.  Why: OpenBLAS and numpy pick their kernels by the CPU at
+    load time, and kernels of other vector widths round differently (the last digits of the
+    measured energies, and through the factorisations the path itself); with these pinned, a
+    machine with AVX-512 runs the kernels one without it runs.  OpenBLAS also splits its sums
+    over as many threads as the machine has cores, and the split rounds differently: the
+    packing of demo moved by 1e-4 m, paper10's by 7e-7 m, between one and two threads, so
+    without the pin a packing depended on the machine's core count.  Effective only before
+    numpy is imported (gma's own entry points import gma first); a value already set is kept,
+    to override the pin."""
     flags = _cpu_flags() if flags is None else flags
     if {"avx2", "fma"} <= flags:
         environ.setdefault("OPENBLAS_CORETYPE", "Haswell")
     environ.setdefault("NPY_DISABLE_CPU_FEATURES", NUMPY_AVX512)
+    environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     return {"openblas_coretype": environ.get("OPENBLAS_CORETYPE", ""),
-            "numpy_disabled_cpu_features": environ.get("NPY_DISABLE_CPU_FEATURES", "")}
+            "numpy_disabled_cpu_features": environ.get("NPY_DISABLE_CPU_FEATURES", ""),
+            "openblas_num_threads": environ.get("OPENBLAS_NUM_THREADS", "")}
 
 
 def cpu_kernels_pinned(environ=_os.environ) -> bool:

@@ -18,9 +18,39 @@ def test_pins_openblas_to_avx2_kernels_only_where_the_cpu_has_them():
 
 
 def test_a_value_already_set_is_kept():
-    env = {"OPENBLAS_CORETYPE": "SkylakeX", "NPY_DISABLE_CPU_FEATURES": ""}
+    env = {"OPENBLAS_CORETYPE": "SkylakeX", "NPY_DISABLE_CPU_FEATURES": "",
+           "OPENBLAS_NUM_THREADS": "4"}
     gma.pin_cpu_kernels(env, flags={"avx2", "fma"})
-    assert env == {"OPENBLAS_CORETYPE": "SkylakeX", "NPY_DISABLE_CPU_FEATURES": ""}
+    assert env == {"OPENBLAS_CORETYPE": "SkylakeX", "NPY_DISABLE_CPU_FEATURES": "",
+                   "OPENBLAS_NUM_THREADS": "4"}
+
+
+def test_blas_runs_on_one_thread_unless_asked():
+    env = {}
+    assert gma.pin_cpu_kernels(env, flags=set())["openblas_num_threads"] == "1"
+    assert env["OPENBLAS_NUM_THREADS"] == "1"
+
+
+def test_a_packing_is_the_same_whatever_the_thread_count(tmp_path):
+    """OpenBLAS splits its sums over OMP_NUM_THREADS threads (default: every core) and the
+    split rounds differently; before the pin demo's packing moved by 1e-4 m between one and two
+    threads, so it depended on the machine's core count."""
+    import subprocess
+    import sys
+
+    import numpy as np
+
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
+    got = []
+    for threads in ("1", "2"):
+        out = tmp_path / f"packing{threads}.npz"
+        subprocess.run([sys.executable, "-m", "gma", "packing", "demo", "--out", str(out)],
+                       check=True, env={**env, "OMP_NUM_THREADS": threads},
+                       capture_output=True)
+        with np.load(out) as z:
+            got.append(np.array(z["positions"]))
+    assert np.array_equal(got[0], got[1])
 
 
 def test_the_test_suite_runs_pinned():
@@ -29,6 +59,7 @@ def test_the_test_suite_runs_pinned():
     if {"avx2", "fma"} <= gma._cpu_flags():
         assert os.environ.get("OPENBLAS_CORETYPE") == "Haswell"
         assert gma.cpu_kernels_pinned()
+    assert os.environ.get("OPENBLAS_NUM_THREADS") == "1"
     assert not gma._NUMPY_WAS_LOADED
 
 
