@@ -86,7 +86,7 @@ $(RUN)/packing.npz: scenes/$(SCENE).toml | $(VENV_STAMP)
 # one resumes from its last complete step when the target runs again.
 compact: $(RUN)/$(ENGINE)/complete
 $(RUN)/yade/complete: scenes/$(SCENE).toml $(RUN)/packing.npz | $(YADE_STAMP)
-	$(YADE) -n -x $(if $(THREADS),-j$(THREADS)) yade_scripts/compact.py \
+	OPENBLAS_NUM_THREADS=1 $(YADE) -n -x $(if $(THREADS),-j$(THREADS)) yade_scripts/compact.py \
 	  --scene scenes/$(SCENE).toml --packing $(RUN)/packing.npz --out $(RUN)/yade \
 	  $(if $(THREADS),--threads $(THREADS)) --probe-executor $(EXECUTOR) \
 	  $(if $(WORKERS),--probe-workers $(WORKERS)) $(if $(SCHEDULER),--scheduler $(SCHEDULER))

@@ -7,7 +7,7 @@ tests/test_engine_records.py reruns tiny with gma.pma against it, and for the ot
 and engines, from the repository root:
 
     .venv/bin/python -m gma packing tiny --out /tmp/cmp/tiny/packing.npz
-    yade -n -x -j1 yade_scripts/compact.py --scene scenes/tiny.toml \\
+    OPENBLAS_NUM_THREADS=1 yade -n -x -j1 yade_scripts/compact.py --scene scenes/tiny.toml \\
         --packing /tmp/cmp/tiny/packing.npz --out /tmp/cmp/tiny/yade --threads 1
     .venv/bin/python -m gma fit /tmp/cmp/tiny/yade
     .venv/bin/python tests/record_compare.py tests/data/records/tiny/yade /tmp/cmp/tiny/yade
