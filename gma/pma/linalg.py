@@ -103,6 +103,16 @@ def nested_dissection(A, points, block: int = 3, leaf: int = 8) -> np.ndarray:
     return (block * blocks[:, None] + np.arange(block)).ravel()
 
 
+def elimination_order(ordering: str, A, points, block: int = 3):
+    """The order ``ordering`` (ORDERINGS) asks of factor_symmetric for A whose dof blocks sit at
+    points: nested_dissection's, or None for AMD (CHOLMOD's own) and for an empty A."""
+    if ordering not in ORDERINGS:
+        raise ValueError(f"ordering {ordering!r} is not one of {list(ORDERINGS)}")
+    if ordering == "amd" or A.shape[0] == 0:
+        return None
+    return nested_dissection(A, points, block=block)
+
+
 def factor_symmetric(A, need_indefinite: bool = True, backend: str | None = None,
                      order=None) -> Factorization | None:
     """Factor the symmetric sparse matrix A (see the module docstring).  ``order``: an

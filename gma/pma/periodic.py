@@ -541,8 +541,7 @@ def tangent(x, H, radii, n_h: float, pairs: Pairs | None = None,
     free[pinned] = False
     Hr = hessian(cn, n_h, free=free)
     Xi = sd.xi[free].reshape(-1, 6)
-    order = (linalg.nested_dissection(Hr, wrapped(x, H)[free]) if ordering == "nested-dissection"
-             and Hr.shape[0] else None)
+    order = linalg.elimination_order(ordering, Hr, wrapped(x, H)[free])
     fac = linalg.factor_symmetric(Hr, need_indefinite=True, order=order)
     if fac is None:
         flags.append("singular")

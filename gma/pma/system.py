@@ -246,8 +246,7 @@ class System:
                                        self.wall_points, self.wall_normals, shear_mode, ppm, pwm)
         H = kernel.hessian(c, self.law, free=net, pp_mask=ppm, pw_mask=pwm)
         Xi = sd.xi[net].reshape(-1, 6)
-        order = (linalg.nested_dissection(H, np.asarray(x).reshape(self.n, 3)[net])
-                 if self.ordering == "nested-dissection" else None)
+        order = linalg.elimination_order(self.ordering, H, np.asarray(x).reshape(self.n, 3)[net])
         fac = Factor(H, np.repeat(net, 3), 0.0, order=order)
         fac.mu = 0.0
         if fac.lu is None:
