@@ -71,7 +71,10 @@ of dphi, compared with gma.jamming.HERTZ_EXPONENTS.
 CLI: ``python -m gma.jamming_periodic --sizes 128,512,2048 --seeds 1,2,3,4 --out
 reports/jamming`` writes states.csv (every state), jamming.csv (every jamming
 point), exponents.csv, summary.md and jamming.png; it skips the (N, seed) whose
-rows are complete in the CSVs and redoes incomplete ones.
+rows are complete in the CSVs.  An (N, seed) in progress keeps its bracket after every bisection
+trial and its last state after every state in ``progress/N<N>_seed<seed>.npz`` of --out
+(:class:`SeedProgress`); interrupted, it resumes from there with the trials and states an
+uninterrupted run would make, and one without that file is redone from its start.
 """
 from __future__ import annotations
 
@@ -82,7 +85,7 @@ import math
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -296,16 +299,34 @@ class JammingPoint:
                 "seconds": round(self.seconds, 3), "cpu_seconds": round(self.cpu_seconds, 3)}
 
 
-def locate_jamming(system, x, phi_low: float = PHI_LOW, rtol: float = PHI_RTOL,
-                   tol: float = TRIAL_TOL, n: int | None = None, seed: int = -1,
-                   log=None) -> JammingPoint:
-    """Bisection of phi between phi_low and the system's current packing fraction, where
-    ``x`` (N, 3) must be a relaxed jammed state (module docstring, step 2).  The
-    system's cell is left at the jammed end."""
-    t0, c0 = time.perf_counter(), time.process_time()
-    n = system.n if n is None else n
-    R, n_h = system.radius, system.n_h
-    floor = geometry.unjammed_energy_floor(system.n, n_h, R)
+@dataclass
+class Bracket:
+    """The bisection between trials, all a resumed bisection continues from: the lower end
+    ``lo`` (while ``low_found`` is False, the next packing fraction to try for an unjammed
+    lower end), the upper end and the jammed state there (positions, cell), the trials and
+    flags so far, and the seconds spent on this (N, seed) up to here (the start's relaxation
+    included)."""
+
+    lo: float
+    phi_hi: float
+    x_hi: np.ndarray
+    H_hi: np.ndarray
+    low_found: bool = False
+    trials: list = field(default_factory=list)
+    flags: list = field(default_factory=list)
+    seconds: float = 0.0
+    cpu_seconds: float = 0.0
+
+    def trials_left(self, rtol: float) -> int:
+        """Bisection trials still to make (the search for the lower end not counted)."""
+        width, goal = self.phi_hi - self.lo, rtol * self.phi_hi
+        return max(0, math.ceil(math.log2(width / goal))) if width > goal else 0
+
+
+def start_bracket(system, x, phi_low: float = PHI_LOW, tol: float = TRIAL_TOL) -> Bracket:
+    """The bracket before the first trial: the system's current packing fraction and ``x``
+    (N, 3), which must be a relaxed jammed state, above; phi_low below."""
+    n_h, R = system.n_h, system.radius
     phi_hi = packing_fraction(system)
     x_hi = np.asarray(x, dtype=float).reshape(system.n, 3)
     c = system.contacts(x_hi)
@@ -316,59 +337,86 @@ def locate_jamming(system, x, phi_low: float = PHI_LOW, rtol: float = PHI_RTOL,
                          f"jammed state")
     if not phi_low < phi_hi:
         raise ValueError(f"locate_jamming: phi_low {phi_low} is not below the start {phi_hi}")
-    trials, flags = [], []
-    H_hi = system.H.copy()
+    return Bracket(float(phi_low), phi_hi, x_hi.copy(), system.H.copy())
+
+
+def locate_jamming(system, x, phi_low: float = PHI_LOW, rtol: float = PHI_RTOL,
+                   tol: float = TRIAL_TOL, n: int | None = None, seed: int = -1,
+                   log=None, bracket: Bracket | None = None, on_trial=None) -> JammingPoint:
+    """Bisection of phi between phi_low and the system's current packing fraction, where
+    ``x`` (N, 3) must be a relaxed jammed state (module docstring, step 2); or, given a
+    ``bracket`` (x and phi_low then unused), from that bracket on, with the same trials as
+    the bisection it was saved from.  ``on_trial(bracket)`` is called after every trial.
+    The system's cell is left at the jammed end."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    n = system.n if n is None else n
+    R, n_h = system.radius, system.n_h
+    floor = geometry.unjammed_energy_floor(system.n, n_h, R)
+    b = start_bracket(system, x, phi_low, tol) if bracket is None else bracket
+    seconds0, cpu0 = b.seconds, b.cpu_seconds
 
     def trial(phi):
-        system.set_cell(H_hi)
-        xt = rescale(system, x_hi, phi)
+        system.set_cell(b.H_hi)
+        xt = rescale(system, b.x_hi, phi)
         r = relax(system, xt, tol)
-        trials.append({"phi": float(phi), "state": r.state, "energy": r.energy,
-                       "residual": r.residual, "iterations": r.iterations,
-                       "seconds": round(r.seconds, 3)})
-        if r.state == geometry.STATE_NOT_CONVERGED and "not_converged_trials" not in flags:
-            flags.append("not_converged_trials")
-        if log:
-            log(f"    phi = {phi:.8f}: {r.state:9s} E / floor = {r.energy / floor:9.3g}, "
-                f"{r.iterations} it ({r.seconds:.2f} s)")
+        b.trials.append({"phi": float(phi), "state": r.state, "energy": r.energy,
+                         "residual": r.residual, "iterations": r.iterations,
+                         "seconds": round(r.seconds, 3)})
+        if r.state == geometry.STATE_NOT_CONVERGED and "not_converged_trials" not in b.flags:
+            b.flags.append("not_converged_trials")
         return r
 
-    lo = phi_low
-    while True:
-        r = trial(lo)
+    def done(r):
+        b.seconds = seconds0 + time.perf_counter() - t0
+        b.cpu_seconds = cpu0 + time.process_time() - c0
+        if log:
+            left = b.trials_left(rtol) if b.low_found else "?"
+            log(f"    trial {len(b.trials)}, phi = {b.trials[-1]['phi']:.8f}: {r.state:9s} "
+                f"E / floor = {r.energy / floor:9.3g}, {r.iterations} it ({r.seconds:.2f} s); "
+                f"bracket {b.phi_hi - b.lo:.1e} wide, {left} trials left")
+        if on_trial is not None:
+            on_trial(b)
+
+    while not b.low_found:
+        r = trial(b.lo)
         if r.state == geometry.STATE_UNJAMMED:
-            break
-        # jammed already at the lower end: it becomes the upper end
-        flags.append("phi_low_moved")
-        if r.state == geometry.STATE_JAMMED:
-            phi_hi, x_hi, H_hi = lo, r.x, system.H.copy()
-        lo -= PHI_LOW_STEP
-        if lo <= 0.3:
-            raise ValueError(f"locate_jamming: still jammed at phi = {lo + PHI_LOW_STEP}")
-    while phi_hi - lo > rtol * phi_hi:
-        mid = 0.5 * (lo + phi_hi)
+            b.low_found = True
+        else:
+            # jammed already at the lower end: it becomes the upper end
+            b.flags.append("phi_low_moved")
+            if r.state == geometry.STATE_JAMMED:
+                b.phi_hi, b.x_hi, b.H_hi = b.lo, r.x, system.H.copy()
+            b.lo -= PHI_LOW_STEP
+            if b.lo <= 0.3:
+                raise ValueError(f"locate_jamming: still jammed at phi = {b.lo + PHI_LOW_STEP}")
+        done(r)
+    while b.phi_hi - b.lo > rtol * b.phi_hi:
+        mid = 0.5 * (b.lo + b.phi_hi)
         r = trial(mid)
         if r.state == geometry.STATE_UNJAMMED:
-            lo = mid
+            b.lo = mid
         else:
-            phi_hi = mid
+            b.phi_hi = mid
             if r.state == geometry.STATE_JAMMED:
                 # the next trials start from the jammed state nearest jamming
-                x_hi, H_hi = r.x, system.H.copy()
+                b.x_hi, b.H_hi = r.x, system.H.copy()
             # a not-converged trial moves the bound but keeps the last jammed start;
             # phi_hi then marks a bound, not the jammed state's packing fraction
-    system.set_cell(H_hi)
+        done(r)
+    system.set_cell(b.H_hi)
+    flags = list(b.flags)
     phi_state = packing_fraction(system)
-    if not math.isclose(phi_state, phi_hi, rel_tol=1e-12):
+    if not math.isclose(phi_state, b.phi_hi, rel_tol=1e-12):
         flags.append("jammed_state_above_bracket")
-    net = network(system, x_hi)
-    c = system.contacts(x_hi)
+    net = network(system, b.x_hi)
+    c = system.contacts(b.x_hi)
     sigma = periodic.stress(c, n_h, system.volume)
-    return JammingPoint(n, seed, 0.5 * (lo + phi_hi), lo, phi_hi, 0.5 * (phi_hi - lo),
-                        net["Z"], net["n_rattlers"], net["n_contacts"], net["n_isostatic"],
-                        periodic.energy(c, n_h), floor, float(np.trace(sigma) / 3.0),
-                        trials, flags, time.perf_counter() - t0, time.process_time() - c0,
-                        x_hi.copy(), H_hi.copy())
+    return JammingPoint(n, seed, 0.5 * (b.lo + b.phi_hi), b.lo, b.phi_hi,
+                        0.5 * (b.phi_hi - b.lo), net["Z"], net["n_rattlers"], net["n_contacts"],
+                        net["n_isostatic"], periodic.energy(c, n_h), floor,
+                        float(np.trace(sigma) / 3.0), list(b.trials), flags,
+                        seconds0 + time.perf_counter() - t0, cpu0 + time.process_time() - c0,
+                        b.x_hi.copy(), b.H_hi.copy())
 
 
 # --------------------------------------------------------------------------
@@ -447,20 +495,28 @@ def measure(system, x, relaxed: Relaxed | None = None, dphi: float = math.nan,
 
 
 def compress(system, jp: JammingPoint, dphis, tol: float = STATE_TOL,
-             on_state=None) -> list[State]:
+             on_state=None, start: int = 0, x=None) -> list[State]:
     """States at phi_J + dphi for the increasing ``dphis``, each from the previous one by
     affine compression and relaxation (the first from the jammed end of ``jp``).
-    ``on_state(k, state)`` is called after each."""
+    ``on_state(k, state, x)`` is called after each, with the state's positions (N, 3) in
+    the system's cell.  ``start`` > 0 resumes after the first ``start`` states, from their
+    last's positions ``x`` with the system's cell set to its cell (those states are not
+    returned)."""
     dphis = np.sort(np.asarray(dphis, dtype=float))
     if jp.x is None:
         raise ValueError("compress: the jamming point carries no jammed state")
     if jp.phi_j + dphis[0] <= jp.phi_jammed:
         raise ValueError(f"compress: phi_J + {dphis[0]:g} is not above the jammed end of the "
                          f"bracket {jp.phi_jammed:.8f}")
-    system.set_cell(jp.H)
-    x = jp.x
+    if not 0 <= start <= len(dphis) or (start > 0 and x is None):
+        raise ValueError(f"compress: start = {start} of {len(dphis)} states, positions "
+                         f"{'missing' if x is None else 'given'}")
+    if start == 0:
+        system.set_cell(jp.H)
+        x = jp.x
     out = []
-    for k, d in enumerate(dphis):
+    for k in range(start, len(dphis)):
+        d = dphis[k]
         t0, c0 = time.perf_counter(), time.process_time()
         x = rescale(system, x, jp.phi_j + d)
         r = relax(system, x, tol)
@@ -469,25 +525,117 @@ def compress(system, jp: JammingPoint, dphis, tol: float = STATE_TOL,
         st.cpu_seconds = time.process_time() - c0
         out.append(st)
         if on_state is not None:
-            on_state(k, st)
+            on_state(k, st, x)
     return out
+
+
+class SeedProgress:
+    """One (N, seed)'s progress in a file, so that an interrupted run resumes where it stopped
+    and makes the same trials and states as one that was not interrupted: after the start's
+    relaxation and every bisection trial the bracket (:class:`Bracket`), after the jamming
+    point and every state the jamming point, the states done and the last one's positions
+    and cell.  Written to a temporary file and renamed, so a kill leaves the previous one.
+    ``identity`` (N, seed and the protocol's settings) must match on load."""
+
+    def __init__(self, path, identity: dict):
+        self.path = Path(path)
+        self.identity = {k: (float(v) if isinstance(v, float) else v) for k, v in
+                         identity.items()}
+
+    def load(self):
+        """None (no file) or ("bisection", Bracket) or ("states", JammingPoint, done, x, H).
+        Raises ValueError naming the file if it is unreadable or of other settings."""
+        if not self.path.exists():
+            return None
+        try:
+            with np.load(self.path, allow_pickle=False) as z:
+                meta = json.loads(str(z["meta"]))
+                arrays = {k: z[k] for k in z.files if k != "meta"}
+        except (OSError, ValueError, KeyError) as exc:
+            raise ValueError(f"{self.path}: not a readable progress file ({exc}); delete it "
+                             f"to start this (N, seed) again") from None
+        if meta.get("identity") != self.identity:
+            raise ValueError(f"{self.path}: made with other settings ({meta.get('identity')}, "
+                             f"not {self.identity}); delete it to start this (N, seed) again, "
+                             f"or run with the settings it was made with")
+        if meta["stage"] == "bisection":
+            b = meta["bracket"]
+            return ("bisection", Bracket(b["lo"], b["phi_hi"], arrays["x"], arrays["H"],
+                                         b["low_found"], b["trials"], b["flags"], b["seconds"],
+                                         b["cpu_seconds"]))
+        jp = JammingPoint(**meta["jamming"], x=arrays["x_j"], H=arrays["H_j"])
+        return ("states", jp, int(meta["states_done"]), arrays["x"], arrays["H"])
+
+    def save_bracket(self, b: Bracket) -> None:
+        bracket = {"lo": b.lo, "phi_hi": b.phi_hi, "low_found": b.low_found,
+                   "trials": b.trials, "flags": b.flags, "seconds": b.seconds,
+                   "cpu_seconds": b.cpu_seconds}
+        self._write({"stage": "bisection", "bracket": bracket}, x=b.x_hi, H=b.H_hi)
+
+    def save_states(self, jp: JammingPoint, done: int, x, H) -> None:
+        point = {f.name: getattr(jp, f.name) for f in fields(jp) if f.name not in ("x", "H")}
+        self._write({"stage": "states", "jamming": point, "states_done": int(done)},
+                    x=x, H=H, x_j=jp.x, H_j=jp.H)
+
+    def remove(self) -> None:
+        self.path.unlink(missing_ok=True)
+
+    def _write(self, meta: dict, **arrays) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        meta = dict(meta, identity=self.identity)
+        tmp = self.path.with_name(self.path.name + ".tmp.npz")
+        np.savez(tmp, meta=np.array(json.dumps(meta)),
+                 **{k: np.asarray(v, dtype=float) for k, v in arrays.items()})
+        os.replace(tmp, self.path)
 
 
 def run_seed(n: int, seed: int, dphis, phi_start: float = PHI_START, phi_low: float = PHI_LOW,
              rtol: float = PHI_RTOL, radius: float = RADIUS, log=None, on_jamming=None,
-             on_state=None):
-    """The whole protocol for one (N, seed): (JammingPoint, [State])."""
+             on_state=None, progress: SeedProgress | None = None):
+    """The whole protocol for one (N, seed): (JammingPoint, [State]).  With ``progress``
+    it is saved as it goes and resumed from what the file holds (the states done before
+    the resume are not returned; ``on_jamming`` is not called again once it was)."""
     t0, c0 = time.perf_counter(), time.process_time()
-    system, r0 = random_start(n, seed, phi_start, radius)
-    if log:
-        log(f"  start at phi = {phi_start}: relaxed in {r0.seconds:.1f} s "
-            f"({r0.lbfgs_iterations} L-BFGS, {r0.iterations} Newton iterations)")
-    jp = locate_jamming(system, r0.x, phi_low, rtol, n=n, seed=seed, log=log)
-    # the start's relaxation is the bisection's price too
-    jp.seconds, jp.cpu_seconds = time.perf_counter() - t0, time.process_time() - c0
-    if on_jamming is not None:
-        on_jamming(jp)
-    states = compress(system, jp, dphis, on_state=on_state)
+    n_h = material(radius)[1]
+    saved = progress.load() if progress is not None else None
+    on_trial = progress.save_bracket if progress is not None else None
+    if saved is None:
+        system, r0 = random_start(n, seed, phi_start, radius)
+        if log:
+            log(f"  start at phi = {phi_start}: relaxed in {r0.seconds:.1f} s "
+                f"({r0.lbfgs_iterations} L-BFGS, {r0.iterations} Newton iterations)")
+        bracket = start_bracket(system, r0.x, phi_low)
+        # the start's relaxation is the bisection's price too
+        bracket.seconds, bracket.cpu_seconds = time.perf_counter() - t0, time.process_time() - c0
+        if on_trial is not None:
+            on_trial(bracket)
+        saved = ("bisection", bracket)
+    if saved[0] == "bisection":
+        bracket = saved[1]
+        system = periodic.PeriodicSystem(np.full(n, radius), n_h, bracket.H_hi)
+        if log and bracket.trials:
+            log(f"  resumed after {len(bracket.trials)} bisection trials "
+                f"({bracket.seconds:.0f} s spent)")
+        jp = locate_jamming(system, None, rtol=rtol, n=n, seed=seed, log=log, bracket=bracket,
+                            on_trial=on_trial)
+        if on_jamming is not None:
+            on_jamming(jp)
+        if progress is not None:
+            progress.save_states(jp, 0, jp.x, jp.H)
+        start, x = 0, None
+    else:
+        _, jp, start, x, H = saved
+        system = periodic.PeriodicSystem(np.full(n, radius), n_h, H)
+        if log:
+            log(f"  resumed after {start} of {len(dphis)} states")
+
+    def state_done(k, st, x):
+        if on_state is not None:
+            on_state(k, st, jp)
+        if progress is not None:
+            progress.save_states(jp, k + 1, x, system.H)
+
+    states = compress(system, jp, dphis, on_state=state_done, start=start, x=x)
     return jp, states
 
 
@@ -985,7 +1133,8 @@ def parser() -> argparse.ArgumentParser:
         description="Isotropic jamming of frictionless Hertz spheres in a periodic cube: "
                     "phi_J, Z_J and the exponents of p, B, G, Z - 6, G/B against the "
                     "literature (O'Hern et al. 2003).  Resumable: complete (N, seed) in the "
-                    "CSVs are skipped.")
+                    "CSVs are skipped, and one in progress resumes after its last trial or "
+                    "state (OUT/progress/).")
     ap.add_argument("--sizes", required=True,
                     type=lambda s: _int_list(s, "sizes", MIN_N), help="e.g. 128,512,2048")
     ap.add_argument("--seeds", required=True,
@@ -1083,14 +1232,68 @@ def _open_results(out: Path, grid):
         return None
     grid_file.write_text(json.dumps({"dphi": [float(g) for g in grid]}) + "\n")
     done = complete_runs(jam_rows, state_rows, grid)
-    # keep only complete runs: an interrupted (N, seed) is redone from its start
-    keep = lambda r: (int(r["N"]), int(r["seed"])) in done      # noqa: E731
-    if len(done) * len(grid) != len(state_rows) or len(done) != len(jam_rows):
-        state_rows = [r for r in state_rows if keep(r)]
-        jam_rows = [r for r in jam_rows if keep(r)]
+    # an incomplete (N, seed) keeps the rows its progress file says are done (it resumes
+    # from there); without one it is redone from its start
+    partial = {}
+    for key in {(int(r["N"]), int(r["seed"])) for r in jam_rows + state_rows} - done:
+        stage, states_done = _progress_stage(progress_path(out, *key))
+        partial[key] = states_done if stage == "states" else -1
+    for key, k in list(partial.items()):
+        if k >= 0 and (sum(1 for j in jam_rows if (int(j["N"]), int(j["seed"])) == key) != 1
+                       or _state_count(state_rows, key) < k):
+            print(f"{progress_path(out, *key)}: the CSVs lack rows it counts as done; N = "
+                  f"{key[0]}, seed {key[1]} is redone from its start", file=sys.stderr)
+            progress_path(out, *key).unlink()
+            partial[key] = -1
+
+    def keep(r, kind):
+        key = (int(r["N"]), int(r["seed"]))
+        if key in done:
+            return True
+        k = partial.get(key, -1)
+        if k < 0:
+            return False
+        return kind == "jam" or float(r["dphi"]) <= float(np.sort(grid)[k - 1]) * (1 + 1e-9) \
+            if k > 0 else kind == "jam"
+
+    kept_states = [r for r in state_rows if keep(r, "state")]
+    kept_jams = [r for r in jam_rows if keep(r, "jam")]
+    if len(kept_states) != len(state_rows) or len(kept_jams) != len(jam_rows):
+        state_rows, jam_rows = kept_states, kept_jams
         write_csv(states_csv, state_rows, STATE_COLUMNS)
         write_csv(jam_csv, jam_rows, JAMMING_COLUMNS)
     return state_rows, jam_rows, done
+
+
+def progress_path(out: Path, n: int, seed: int) -> Path:
+    """Where run_seed's progress for (N, seed) is kept while it is incomplete."""
+    return Path(out) / "progress" / f"N{n}_seed{seed}.npz"
+
+
+def _progress_stage(path: Path, trials: bool = False):
+    """(stage, states done) of a progress file, (None, 0) if there is none or it cannot be
+    read (its load then says why); with ``trials`` also the bisection trials it holds."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta"]))
+        done = (meta["stage"], int(meta.get("states_done", 0)))
+        if trials:
+            held = meta["bracket"]["trials"] if meta["stage"] == "bisection" \
+                else meta["jamming"]["trials"]
+            done += (len(held),)
+        return done
+    except (OSError, ValueError, KeyError):
+        return (None, 0, 0) if trials else (None, 0)
+
+
+def _state_count(state_rows, key) -> int:
+    return sum(1 for r in state_rows if (int(r["N"]), int(r["seed"])) == key)
+
+
+def _identity(a, grid, n: int, seed: int) -> dict:
+    return {"N": int(n), "seed": int(seed), "phi_start": float(a.phi_start),
+            "phi_low": float(PHI_LOW), "rtol": float(PHI_RTOL), "radius": float(RADIUS),
+            "dphi": [float(g) for g in np.sort(grid)]}
 
 
 def _run_missing(a, out: Path, grid, state_rows, jam_rows, done) -> int:
@@ -1108,7 +1311,8 @@ def _run_missing(a, out: Path, grid, state_rows, jam_rows, done) -> int:
         tot = float(j["seconds"]) + sum(float(r["seconds"]) for r in state_rows
                                         if int(r["N"]) == n and int(r["seed"]) == s)
         done_seconds.setdefault(n, []).append(tot)
-    total_states = len(todo) * len(grid)
+    # the states kept of an interrupted (N, seed) are not redone
+    total_states = sum(len(grid) - _state_count(state_rows, key) for key in todo)
     states_done = 0
     log = None if a.quiet else (lambda m: print(m, flush=True))
     for idx, (n, s) in enumerate(todo):
@@ -1121,30 +1325,35 @@ def _run_missing(a, out: Path, grid, state_rows, jam_rows, done) -> int:
             print(f"  phi_J = {jp.phi_j:.7f} +- {jp.half_width:.1e}, Z_J = {jp.z_j:.4f} "
                   f"({jp.n_rattlers} rattlers, N_c - N_iso = {jp.n_contacts - jp.n_isostatic}), "
                   f"{len(jp.trials)} trials, {jp.seconds:.1f} s", flush=True)
-            on_jamming.jp = jp
 
-        def on_state(k, st, n=n, s=s):
+        def on_state(k, st, jp, n=n, s=s):
             nonlocal states_done
-            jp = on_jamming.jp
             append_csv(states_csv, st.row(n, s, jp.phi_j), STATE_COLUMNS)
             states_done += 1
             left = _estimate_left(done_seconds, todo[idx + 1:], n, time.perf_counter() - t_seed)
             if not math.isfinite(left):
                 # no complete seed yet: this seed's states so far
                 el = time.perf_counter() - t_seed
-                left = el / (k + 1) * (total_states - states_done)
+                left = el / states_done * (total_states - states_done)
             print(f"  dphi = {st.dphi:.2e}: p = {st.p:.3e} Pa, B = {st.B:.3e}, G = {st.G:.3e}, "
                   f"Z = {st.Z:.4f}, {st.n_rattlers} rattlers"
                   + ("" if st.converged else f", NOT CONVERGED {st.flags}")
                   + f" ({st.seconds:.1f} s) | {states_done}/{total_states} states, about "
                   f"{format_duration(left)} left", flush=True)
 
+        progress = SeedProgress(progress_path(out, n, s), _identity(a, grid, n, s))
+        stage, k, trials = _progress_stage(progress.path, trials=True)
+        if stage is not None:
+            print(f"  resuming from {progress.path}: "
+                  + (f"after {trials} bisection trials" if stage == "bisection"
+                     else f"after {k} of {len(grid)} states"), flush=True)
         try:
             run_seed(n, s, grid, phi_start=a.phi_start, log=log, on_jamming=on_jamming,
-                     on_state=on_state)
+                     on_state=on_state, progress=progress)
         except ValueError as exc:
             print(f"N = {n}, seed {s}: {exc}", file=sys.stderr)
             return 1
+        progress.remove()
         done_seconds.setdefault(n, []).append(time.perf_counter() - t_seed)
     return 0
 

@@ -267,3 +267,69 @@ def test_cli_writes_every_file_and_resumes(tmp_path, capsys):
     assert J.main(args[:-7] + ["--dphi-min", "1e-4", "--quiet"]) == 1
     assert "another dphi grid" in capsys.readouterr().err
     assert len(_rows(out / "states.csv")) == 3
+
+
+def _physics(rows):
+    """The rows without their timings (a resumed run's seconds differ)."""
+    return [{k: v for k, v in r.items() if k not in ("seconds", "cpu_seconds")} for r in rows]
+
+
+@pytest.mark.parametrize("stop_at", ["bisection", "states"])
+def test_an_interrupted_seed_resumes_where_it_stopped(tmp_path, capsys, monkeypatch, stop_at):
+    """Killed in the middle of its bisection or of its states, an (N, seed) resumes from its
+    progress file: the trials and states already made are not made again, and every row is
+    the uninterrupted run's but the seconds."""
+    args = ["--sizes", "32", "--seeds", "1", "--dphi-min", "1e-3", "--dphi-max", "1e-1",
+            "--per-decade", "1", "--quiet"]
+    calls = []
+    real_relax = J.relax
+
+    def counting(*a, **k):
+        calls.append(1)
+        return real_relax(*a, **k)
+
+    monkeypatch.setattr(J, "relax", counting)
+    whole = tmp_path / "whole"
+    assert J.main(args + ["--out", str(whole)]) == 0
+    total = len(calls)
+    trials = int(_rows(whole / "jamming.csv")[0]["n_trials"])
+    assert total == 1 + trials + 3
+    stop = 1 + trials // 2 if stop_at == "bisection" else 1 + trials + 2
+
+    def interrupted(*a, **k):
+        if len(calls) == stop:
+            raise KeyboardInterrupt
+        return counting(*a, **k)
+
+    calls.clear()
+    monkeypatch.setattr(J, "relax", interrupted)
+    out = tmp_path / "resumed"
+    with pytest.raises(KeyboardInterrupt):
+        J.main(args + ["--out", str(out)])
+    assert J.progress_path(out, 32, 1).exists()
+    assert len(J.read_csv(out / "jamming.csv")) == (1 if stop_at == "states" else 0)
+    monkeypatch.setattr(J, "relax", counting)
+    capsys.readouterr()
+    assert J.main(args + ["--out", str(out)]) == 0
+    said = capsys.readouterr().out
+    assert (f"after {trials // 2} bisection trials" if stop_at == "bisection"
+            else "after 2 of 3 states") in said, said
+    assert len(calls) == total, "a trial or state was made twice"
+    assert not J.progress_path(out, 32, 1).exists()
+    for name in ("jamming.csv", "states.csv"):
+        assert _physics(_rows(out / name)) == _physics(_rows(whole / name)), name
+
+
+def test_a_progress_file_of_other_settings_is_refused(tmp_path, capsys):
+    out = tmp_path / "jam"
+    grid = J.dphi_grid(1e-3, 1e-1, 1)
+    a = J.parser().parse_args(["--sizes", "32", "--seeds", "1", "--out", str(out),
+                               "--dphi-min", "1e-3", "--per-decade", "1"])
+    J.SeedProgress(J.progress_path(out, 32, 1), J._identity(a, grid, 32, 1)).save_bracket(
+        J.Bracket(0.6, 0.7, np.zeros((32, 3)), np.eye(3)))
+    before = J.progress_path(out, 32, 1).read_bytes()
+    assert J.main(["--sizes", "32", "--seeds", "1", "--out", str(out), "--dphi-min", "1e-3",
+                   "--per-decade", "1", "--phi-start", "0.72", "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert "other settings" in err and "delete it" in err
+    assert J.progress_path(out, 32, 1).read_bytes() == before
