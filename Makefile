@@ -213,7 +213,8 @@ jamming: $(RUN)/$(ENGINE)/complete | $(VENV_STAMP)
 
 # The jamming literature (gma.jamming_periodic, docs/jamming.md): frictionless Hertz spheres
 # compressed isotropically in a periodic cube, phi_J, Z_J and the power-law exponents with
-# intervals over the seeds; reports/jamming/ (resumable: complete (N, seed) are skipped).
+# intervals over the seeds; reports/jamming/ (resumable: complete (N, seed) are skipped, one
+# in progress resumes after its last bisection trial or state, reports/jamming/progress/).
 JAMMING_SIZES ?= 128,512,2048
 JAMMING_SEEDS ?= 1,2,3,4
 jamming-periodic: | $(VENV_STAMP)
