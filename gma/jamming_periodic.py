@@ -1246,18 +1246,21 @@ def _open_results(out: Path, grid):
             progress_path(out, *key).unlink()
             partial[key] = -1
 
-    def keep(r, kind):
+    first = np.sort(grid)
+
+    def kept(r, is_state: bool) -> bool:
         key = (int(r["N"]), int(r["seed"]))
         if key in done:
             return True
         k = partial.get(key, -1)
-        if k < 0:
+        if k < 0:                    # no progress file, or one still in its bisection
             return False
-        return kind == "jam" or float(r["dphi"]) <= float(np.sort(grid)[k - 1]) * (1 + 1e-9) \
-            if k > 0 else kind == "jam"
+        if not is_state:
+            return True
+        return k > 0 and float(r["dphi"]) <= float(first[k - 1]) * (1 + 1e-9)
 
-    kept_states = [r for r in state_rows if keep(r, "state")]
-    kept_jams = [r for r in jam_rows if keep(r, "jam")]
+    kept_states = [r for r in state_rows if kept(r, True)]
+    kept_jams = [r for r in jam_rows if kept(r, False)]
     if len(kept_states) != len(state_rows) or len(kept_jams) != len(jam_rows):
         state_rows, jam_rows = kept_states, kept_jams
         write_csv(states_csv, state_rows, STATE_COLUMNS)
@@ -1303,6 +1306,8 @@ def _run_missing(a, out: Path, grid, state_rows, jam_rows, done) -> int:
     states_csv, jam_csv = out / "states.csv", out / "jamming.csv"
     todo = [(n, s) for n in a.sizes for s in a.seeds if (n, s) not in done]
     for n, s in sorted(done):
+        # left by a run killed between its last row and the file's removal
+        progress_path(out, n, s).unlink(missing_ok=True)
         if n in a.sizes and s in a.seeds:
             print(f"N = {n}, seed {s}: complete in {states_csv}, skipped", flush=True)
     done_seconds: dict = {}
