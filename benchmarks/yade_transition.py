@@ -8,7 +8,8 @@ packing in yadelib.Sim, sets GlobalStiffnessTimeStepper's cap to F PWaveTimeStep
 is 2) and NewtonIntegrator's damping to D (the scene's yade.damping by default), and relaxes the
 first STEPS compaction steps as the driver does (affine premap, then Sim.relax with the scene's
 tolerance and yade.max_steps), printing each step's state, DEM steps, time step over
-PWaveTimeStep, residual, energy and coordination.  --max-steps M replaces the scene's
+PWaveTimeStep, residual, energy and coordination, and every two minutes of a long one its DEM
+steps, residual and energy so far.  --max-steps M replaces the scene's
 yade.max_steps (the cap on DEM steps of each relaxation).  One process, one path: compare settings in
 processes started together.
 """
@@ -60,7 +61,7 @@ def main(argv):
         sim.set_positions(yadelib.box_map(sim.A, sim.c, A1, c1, sim.positions()))
         sim.set_box(A1, c1)
         t = time.time()
-        st, info = sim.relax(f"step {k}")
+        st, info = sim.relax(f"step {k}", progress=lambda m: print(m, flush=True), every=120.0)
         print(f"{label} step {k} eps33 {path[k]:.3f}: {info['state']}, {info['iterations']} DEM "
               f"steps, dt {sim.O.dt / pw:.2f} PWaveTimeStep, residual {st.residual:.2e}, "
               f"E {st.energy:.4e} J, Z {st.q.get('coordination', float('nan')):.3f}, "
