@@ -115,6 +115,12 @@ TRIAL_TOL = 1e-8
 # is 1e-6); 1e-10 leaves the force balance error four decades below that.
 STATE_TOL = 1e-10
 MAX_ITERATIONS = 1000
+# L-BFGS evaluations a relaxation may spend before Newton (scenes/paper.toml's budget for the
+# same reason): at N = 7,357 the minimiser's default of 20,000 ran out within 1e-4 of the onset,
+# and Newton from there stagnated, leaving the state at phi_J + 1e-5 not converged (2.8e-3 after
+# 20,000 evaluations and 30 Newton steps) and five of the bisection's trials too.  A relaxation
+# that needs fewer is unchanged by it.
+FIRST_ORDER_ITERATIONS = 400_000
 # dphi range and sampling (module docstring for the lower end).
 DPHI_MIN = 1e-5
 DPHI_MAX = 1e-1
@@ -206,7 +212,7 @@ def relax(system, x, tol: float, max_iterations: int = MAX_ITERATIONS) -> Relaxe
     n, R = system.n, system.radius
     floor = geometry.unjammed_energy_floor(n, system.n_h, R)
     options = NewtonOptions(max_iterations=max_iterations, block=3, first_order_until=1e-3,
-                            energy_floor=floor)
+                            first_order_iterations=FIRST_ORDER_ITERATIONS, energy_floor=floor)
     r = minimize(system.fun, system.hess, np.asarray(x, dtype=float).ravel(), system.residual,
                  tol, options, split=system.split, hess_psd=system.hess_psd, x_scale=R,
                  max_step=0.25 * R)
@@ -1296,6 +1302,7 @@ def _state_count(state_rows, key) -> int:
 def _identity(a, grid, n: int, seed: int) -> dict:
     return {"N": int(n), "seed": int(seed), "phi_start": float(a.phi_start),
             "phi_low": float(PHI_LOW), "rtol": float(PHI_RTOL), "radius": float(RADIUS),
+            "first_order_iterations": int(FIRST_ORDER_ITERATIONS),
             "dphi": [float(g) for g in np.sort(grid)]}
 
 
@@ -1331,15 +1338,20 @@ def _run_missing(a, out: Path, grid, state_rows, jam_rows, done) -> int:
                   f"({jp.n_rattlers} rattlers, N_c - N_iso = {jp.n_contacts - jp.n_isostatic}), "
                   f"{len(jp.trials)} trials, {jp.seconds:.1f} s", flush=True)
 
+        states_clock = None     # (when this seed's first state began, states done before it)
+
         def on_state(k, st, jp, n=n, s=s):
-            nonlocal states_done
+            nonlocal states_done, states_clock
             append_csv(states_csv, st.row(n, s, jp.phi_j), STATE_COLUMNS)
             states_done += 1
             left = _estimate_left(done_seconds, todo[idx + 1:], n, time.perf_counter() - t_seed)
             if not math.isfinite(left):
-                # no complete seed yet: this seed's states so far
-                el = time.perf_counter() - t_seed
-                left = el / states_done * (total_states - states_done)
+                # no complete seed yet: this seed's states so far (the bisection not counted)
+                if states_clock is None:
+                    states_clock = (time.perf_counter() - st.seconds, states_done - 1)
+                t0, before = states_clock
+                left = ((time.perf_counter() - t0) / (states_done - before)
+                        * (total_states - states_done))
             print(f"  dphi = {st.dphi:.2e}: p = {st.p:.3e} Pa, B = {st.B:.3e}, G = {st.G:.3e}, "
                   f"Z = {st.Z:.4f}, {st.n_rattlers} rattlers"
                   + ("" if st.converged else f", NOT CONVERGED {st.flags}")
