@@ -554,9 +554,7 @@ class SeedProgress:
         if not self.path.exists():
             return None
         try:
-            with np.load(self.path, allow_pickle=False) as z:
-                meta = json.loads(str(z["meta"]))
-                arrays = {k: z[k] for k in z.files if k != "meta"}
+            meta, arrays = _read_progress(self.path)
         except (OSError, ValueError, KeyError) as exc:
             raise ValueError(f"{self.path}: not a readable progress file ({exc}); delete it "
                              f"to start this (N, seed) again") from None
@@ -593,6 +591,15 @@ class SeedProgress:
         np.savez(tmp, meta=np.array(json.dumps(meta)),
                  **{k: np.asarray(v, dtype=float) for k, v in arrays.items()})
         os.replace(tmp, self.path)
+
+
+def _read_progress(path, arrays: bool = True):
+    """(meta dict, {name: array}) of a SeedProgress file (the arrays left out without
+    ``arrays``)."""
+    with np.load(path, allow_pickle=False) as z:
+        meta = json.loads(str(z["meta"]))
+        held = {k: z[k] for k in z.files if k != "meta"} if arrays else {}
+    return meta, held
 
 
 def run_seed(n: int, seed: int, dphis, phi_start: float = PHI_START, phi_low: float = PHI_LOW,
@@ -1242,7 +1249,7 @@ def _open_results(out: Path, grid):
     # from there); without one it is redone from its start
     partial = {}
     for key in {(int(r["N"]), int(r["seed"])) for r in jam_rows + state_rows} - done:
-        stage, states_done = _progress_stage(progress_path(out, *key))
+        stage, states_done, _ = _progress_stage(progress_path(out, *key))
         partial[key] = states_done if stage == "states" else -1
     for key, k in list(partial.items()):
         if k >= 0 and (sum(1 for j in jam_rows if (int(j["N"]), int(j["seed"])) == key) != 1
@@ -1279,20 +1286,16 @@ def progress_path(out: Path, n: int, seed: int) -> Path:
     return Path(out) / "progress" / f"N{n}_seed{seed}.npz"
 
 
-def _progress_stage(path: Path, trials: bool = False):
-    """(stage, states done) of a progress file, (None, 0) if there is none or it cannot be
-    read (its load then says why); with ``trials`` also the bisection trials it holds."""
+def _progress_stage(path: Path):
+    """(stage, states done, bisection trials held) of a progress file, (None, 0, 0) if there is
+    none or it cannot be read (SeedProgress.load then says why)."""
     try:
-        with np.load(path, allow_pickle=False) as z:
-            meta = json.loads(str(z["meta"]))
-        done = (meta["stage"], int(meta.get("states_done", 0)))
-        if trials:
-            held = meta["bracket"]["trials"] if meta["stage"] == "bisection" \
-                else meta["jamming"]["trials"]
-            done += (len(held),)
-        return done
+        meta, _ = _read_progress(path, arrays=False)
+        held = meta["bracket"]["trials"] if meta["stage"] == "bisection" \
+            else meta["jamming"]["trials"]
+        return meta["stage"], int(meta.get("states_done", 0)), len(held)
     except (OSError, ValueError, KeyError):
-        return (None, 0, 0) if trials else (None, 0)
+        return None, 0, 0
 
 
 def _state_count(state_rows, key) -> int:
@@ -1359,7 +1362,7 @@ def _run_missing(a, out: Path, grid, state_rows, jam_rows, done) -> int:
                   f"{format_duration(left)} left", flush=True)
 
         progress = SeedProgress(progress_path(out, n, s), _identity(a, grid, n, s))
-        stage, k, trials = _progress_stage(progress.path, trials=True)
+        stage, k, trials = _progress_stage(progress.path)
         if stage is not None:
             print(f"  resuming from {progress.path}: "
                   + (f"after {trials} bisection trials" if stage == "bisection"
