@@ -535,6 +535,22 @@ def compress(system, jp: JammingPoint, dphis, tol: float = STATE_TOL,
     return out
 
 
+@dataclass
+class Resumed:
+    """What a progress file holds: during the bisection its ``bracket``; after it the jamming
+    point ``jp``, the number of states done and the last state's positions ``x`` and cell
+    ``H`` (those of the jamming point itself before the first state)."""
+    bracket: Bracket | None = None
+    jp: JammingPoint | None = None
+    states_done: int = 0
+    x: np.ndarray | None = None
+    H: np.ndarray | None = None
+
+    @property
+    def bisecting(self) -> bool:
+        return self.bracket is not None
+
+
 class SeedProgress:
     """One (N, seed)'s progress in a file, so that an interrupted run resumes where it stopped
     and makes the same trials and states as one that was not interrupted: after the start's
@@ -548,9 +564,9 @@ class SeedProgress:
         self.identity = {k: (float(v) if isinstance(v, float) else v) for k, v in
                          identity.items()}
 
-    def load(self):
-        """None (no file) or ("bisection", Bracket) or ("states", JammingPoint, done, x, H).
-        Raises ValueError naming the file if it is unreadable or of other settings."""
+    def load(self) -> Resumed | None:
+        """None if there is no file, else what it holds.  Raises ValueError naming the file if
+        it is unreadable or of other settings."""
         if not self.path.exists():
             return None
         try:
@@ -564,11 +580,12 @@ class SeedProgress:
                              f"or run with the settings it was made with")
         if meta["stage"] == "bisection":
             b = meta["bracket"]
-            return ("bisection", Bracket(b["lo"], b["phi_hi"], arrays["x"], arrays["H"],
-                                         b["low_found"], b["trials"], b["flags"], b["seconds"],
-                                         b["cpu_seconds"]))
+            return Resumed(bracket=Bracket(b["lo"], b["phi_hi"], arrays["x"], arrays["H"],
+                                           b["low_found"], b["trials"], b["flags"],
+                                           b["seconds"], b["cpu_seconds"]))
         jp = JammingPoint(**meta["jamming"], x=arrays["x_j"], H=arrays["H_j"])
-        return ("states", jp, int(meta["states_done"]), arrays["x"], arrays["H"])
+        return Resumed(jp=jp, states_done=int(meta["states_done"]), x=arrays["x"],
+                       H=arrays["H"])
 
     def save_bracket(self, b: Bracket) -> None:
         bracket = {"lo": b.lo, "phi_hi": b.phi_hi, "low_found": b.low_found,
@@ -622,9 +639,9 @@ def run_seed(n: int, seed: int, dphis, phi_start: float = PHI_START, phi_low: fl
         bracket.seconds, bracket.cpu_seconds = time.perf_counter() - t0, time.process_time() - c0
         if on_trial is not None:
             on_trial(bracket)
-        saved = ("bisection", bracket)
-    if saved[0] == "bisection":
-        bracket = saved[1]
+        saved = Resumed(bracket=bracket)
+    if saved.bisecting:
+        bracket = saved.bracket
         system = periodic.PeriodicSystem(np.full(n, radius), n_h, bracket.H_hi)
         if log and bracket.trials:
             log(f"  resumed after {len(bracket.trials)} bisection trials "
@@ -637,8 +654,8 @@ def run_seed(n: int, seed: int, dphis, phi_start: float = PHI_START, phi_low: fl
             progress.save_states(jp, 0, jp.x, jp.H)
         start, x = 0, None
     else:
-        _, jp, start, x, H = saved
-        system = periodic.PeriodicSystem(np.full(n, radius), n_h, H)
+        jp, start, x = saved.jp, saved.states_done, saved.x
+        system = periodic.PeriodicSystem(np.full(n, radius), n_h, saved.H)
         if log:
             log(f"  resumed after {start} of {len(dphis)} states")
 
