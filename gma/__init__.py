@@ -16,9 +16,28 @@ import sys as _sys
 
 __version__ = "0.1.0"
 
-# numpy's AVX-512 code paths, which a CPU without AVX-512 never takes
-NUMPY_AVX512 = ("AVX512F AVX512CD AVX512_KNL AVX512_KNM AVX512_SKX AVX512_CLX AVX512_CNL "
-                "AVX512_ICL AVX512_SPR")
+# numpy's AVX-512 code paths, which a CPU without AVX-512 never takes, each with the
+# /proc/cpuinfo flags it needs (numpy's own definitions of the groups)
+NUMPY_AVX512 = {
+    "AVX512F": {"avx512f"},
+    "AVX512CD": {"avx512cd"},
+    "AVX512_KNL": {"avx512er", "avx512pf"},
+    "AVX512_KNM": {"avx5124fmaps", "avx5124vnniw", "avx512_vpopcntdq"},
+    "AVX512_SKX": {"avx512vl", "avx512bw", "avx512dq"},
+    "AVX512_CLX": {"avx512_vnni"},
+    "AVX512_CNL": {"avx512ifma", "avx512vbmi"},
+    "AVX512_ICL": {"avx512_vbmi2", "avx512_bitalg", "avx512_vpopcntdq"},
+    "AVX512_SPR": {"avx512_fp16"},
+}
+
+
+def numpy_avx512_features(flags) -> str:
+    """The numpy AVX-512 features this CPU has (its /proc/cpuinfo ``flags``), space-separated:
+    the ones to disable.  Only those: numpy warns at import about every name of
+    NPY_DISABLE_CPU_FEATURES that the CPU lacks (Debian's numpy 1.24 in each YADE run did)."""
+    if "avx512f" not in flags:
+        return ""
+    return " ".join(name for name, need in NUMPY_AVX512.items() if need <= set(flags))
 
 
 def _cpu_flags() -> set:
@@ -34,8 +53,8 @@ def _cpu_flags() -> set:
 
 def pin_cpu_kernels(environ=_os.environ, flags=None) -> dict:
     """Set, where unset, OPENBLAS_CORETYPE = Haswell (OpenBLAS's AVX2 kernels; only on a CPU
-    with AVX2 and FMA), NPY_DISABLE_CPU_FEATURES = the AVX-512 family and OPENBLAS_NUM_THREADS
-    = 1.  Returns what is in effect.  Why: OpenBLAS and numpy pick their kernels by the CPU at
+    with AVX2 and FMA), NPY_DISABLE_CPU_FEATURES = the AVX-512 features the CPU has (none on a
+    CPU without AVX-512, where numpy cannot take them anyway) and OPENBLAS_NUM_THREADS = 1.  Returns what is in effect.  Why: OpenBLAS and numpy pick their kernels by the CPU at
     load time, and kernels of other vector widths round differently (the last digits of the
     measured energies, and through the factorisations the path itself); with these pinned, a
     machine with AVX-512 runs the kernels one without it runs.  OpenBLAS also splits its sums
@@ -47,7 +66,9 @@ def pin_cpu_kernels(environ=_os.environ, flags=None) -> dict:
     flags = _cpu_flags() if flags is None else flags
     if {"avx2", "fma"} <= flags:
         environ.setdefault("OPENBLAS_CORETYPE", "Haswell")
-    environ.setdefault("NPY_DISABLE_CPU_FEATURES", NUMPY_AVX512)
+    avx512 = numpy_avx512_features(flags)
+    if avx512:
+        environ.setdefault("NPY_DISABLE_CPU_FEATURES", avx512)
     environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     return {"openblas_coretype": environ.get("OPENBLAS_CORETYPE", ""),
             "numpy_disabled_cpu_features": environ.get("NPY_DISABLE_CPU_FEATURES", ""),

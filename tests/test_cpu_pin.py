@@ -11,10 +11,44 @@ def test_pins_openblas_to_avx2_kernels_only_where_the_cpu_has_them():
     env = {}
     got = gma.pin_cpu_kernels(env, flags={"sse2", "avx2", "fma"})
     assert env["OPENBLAS_CORETYPE"] == "Haswell" and got["openblas_coretype"] == "Haswell"
-    assert "AVX512F" in env["NPY_DISABLE_CPU_FEATURES"].split()
+    assert "NPY_DISABLE_CPU_FEATURES" not in env    # no AVX-512 to keep numpy off
     old = {}
     gma.pin_cpu_kernels(old, flags={"sse2", "avx"})          # no AVX2: Haswell would not run
     assert "OPENBLAS_CORETYPE" not in old and not gma.cpu_kernels_pinned(old)
+
+
+def test_numpy_is_kept_off_exactly_the_avx512_features_the_cpu_has():
+    """numpy warns at import about each disabled feature the CPU lacks, so the pin names only
+    those it has; on an AVX-512 CPU, every group whose flags are all there."""
+    skylake = {"avx2", "fma", "avx512f", "avx512cd", "avx512vl", "avx512bw", "avx512dq"}
+    env = {}
+    gma.pin_cpu_kernels(env, flags=skylake)
+    assert env["NPY_DISABLE_CPU_FEATURES"].split() == ["AVX512F", "AVX512CD", "AVX512_SKX"]
+    icelake = skylake | {"avx512_vnni", "avx512ifma", "avx512vbmi", "avx512_vbmi2",
+                         "avx512_bitalg", "avx512_vpopcntdq"}
+    assert gma.numpy_avx512_features(icelake).split() == [
+        "AVX512F", "AVX512CD", "AVX512_SKX", "AVX512_CLX", "AVX512_CNL", "AVX512_ICL"]
+    assert gma.numpy_avx512_features({"avx512cd", "avx2"}) == ""   # nothing without AVX512F
+
+
+def test_debian_numpy_under_the_pin_imports_without_a_warning():
+    """YADE's Python (Debian's numpy 1.24) inherits the pin; on this machine its import warned
+    about each AVX-512 name the CPU lacks, in every YADE run."""
+    import shutil
+    import subprocess
+    import sys
+
+    debian = "/usr/bin/python3"
+    if not shutil.which(debian) or subprocess.run([debian, "-c", "import numpy"],
+                                                  capture_output=True).returncode:
+        import pytest
+        pytest.skip("no system python3 with numpy (Debian's python3-numpy comes with yade)")
+    env = dict(os.environ)
+    env.pop("NPY_DISABLE_CPU_FEATURES", None)
+    gma.pin_cpu_kernels(env)
+    got = subprocess.run([debian, "-W", "default", "-c", "import numpy"], env=env,
+                         capture_output=True, text=True)
+    assert got.returncode == 0 and "NPY_DISABLE_CPU_FEATURES" not in got.stderr, got.stderr
 
 
 def test_a_value_already_set_is_kept():
