@@ -74,7 +74,10 @@ point), exponents.csv, summary.md and jamming.png; it skips the (N, seed) whose
 rows are complete in the CSVs.  An (N, seed) in progress keeps its bracket after every bisection
 trial and its last state after every state in ``progress/N<N>_seed<seed>.npz`` of --out
 (:class:`SeedProgress`); interrupted, it resumes from there with the trials and states an
-uninterrupted run would make, and one without that file is redone from its start.
+uninterrupted run would make, and one without that file is redone from its start.  A
+progress file past its bisection carries its jamming point, so one copied to another --out
+without the CSVs' rows resumes there: the jamming point's row is rewritten from it and the
+states are redone from it, the bisection kept.
 """
 from __future__ import annotations
 
@@ -1268,13 +1271,30 @@ def _open_results(out: Path, grid):
     for key in {(int(r["N"]), int(r["seed"])) for r in jam_rows + state_rows} - done:
         stage, states_done, _ = _progress_stage(progress_path(out, *key))
         partial[key] = states_done if stage == "states" else -1
+    for key in _progress_keys(out) - done - set(partial):
+        stage, states_done, _ = _progress_stage(progress_path(out, *key))
+        if stage == "states":        # a progress file brought without the CSVs' rows
+            partial[key] = states_done
+    restored = False
     for key, k in list(partial.items()):
-        if k >= 0 and (sum(1 for j in jam_rows if (int(j["N"]), int(j["seed"])) == key) != 1
-                       or _state_count(state_rows, key) < k):
-            print(f"{progress_path(out, *key)}: the CSVs lack rows it counts as done; N = "
-                  f"{key[0]}, seed {key[1]} is redone from its start", file=sys.stderr)
-            progress_path(out, *key).unlink()
-            partial[key] = -1
+        if k < 0:
+            continue
+        path = progress_path(out, *key)
+        own = [j for j in jam_rows if (int(j["N"]), int(j["seed"])) == key]
+        if len(own) != 1:
+            # the progress file holds the jamming point: its row is rewritten from it
+            jam_rows = [j for j in jam_rows if j not in own] + [_progress_jamming_row(path)]
+            restored = True
+            print(f"{path}: N = {key[0]}, seed {key[1]}: its jamming point is taken from the "
+                  f"progress file into {jam_csv}", file=sys.stderr)
+        if _state_count(state_rows, key) < k:
+            # the states' rows are not in the progress file: they are redone from the
+            # jamming point it holds, and the bisection is kept
+            _rewind_to_jamming_point(path)
+            partial[key] = 0
+            print(f"{path}: {states_csv} lacks states it counts as done; N = {key[0]}, "
+                  f"seed {key[1]} redoes its states from its jamming point (the bisection is "
+                  f"kept)", file=sys.stderr)
 
     first = np.sort(grid)
 
@@ -1291,7 +1311,7 @@ def _open_results(out: Path, grid):
 
     kept_states = [r for r in state_rows if kept(r, True)]
     kept_jams = [r for r in jam_rows if kept(r, False)]
-    if len(kept_states) != len(state_rows) or len(kept_jams) != len(jam_rows):
+    if restored or len(kept_states) != len(state_rows) or len(kept_jams) != len(jam_rows):
         state_rows, jam_rows = kept_states, kept_jams
         write_csv(states_csv, state_rows, STATE_COLUMNS)
         write_csv(jam_csv, jam_rows, JAMMING_COLUMNS)
@@ -1301,6 +1321,31 @@ def _open_results(out: Path, grid):
 def progress_path(out: Path, n: int, seed: int) -> Path:
     """Where run_seed's progress for (N, seed) is kept while it is incomplete."""
     return Path(out) / "progress" / f"N{n}_seed{seed}.npz"
+
+
+def _progress_keys(out: Path) -> set:
+    """The (N, seed) of the progress files in ``out``."""
+    keys = set()
+    for f in (Path(out) / "progress").glob("N*_seed*.npz"):
+        n, _, seed = f.stem[1:].partition("_seed")
+        if n.isdigit() and seed.isdigit():
+            keys.add((int(n), int(seed)))
+    return keys
+
+
+def _progress_jamming_row(path: Path) -> dict:
+    """The jamming.csv row of the jamming point a progress file past its bisection holds."""
+    meta, _ = _read_progress(path, arrays=False)
+    return {k: str(v) for k, v in JammingPoint(**meta["jamming"]).row().items()}
+
+
+def _rewind_to_jamming_point(path: Path) -> None:
+    """Make a progress file past its bisection hold no state done: the next state starts from
+    its jamming point, as it did the first time."""
+    meta, arrays = _read_progress(path)
+    progress = SeedProgress(path, meta["identity"])
+    jp = JammingPoint(**meta["jamming"], x=arrays["x_j"], H=arrays["H_j"])
+    progress.save_states(jp, 0, jp.x, jp.H)
 
 
 def _progress_stage(path: Path):

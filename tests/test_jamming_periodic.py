@@ -320,6 +320,54 @@ def test_an_interrupted_seed_resumes_where_it_stopped(tmp_path, capsys, monkeypa
         assert _physics(_rows(out / name)) == _physics(_rows(whole / name)), name
 
 
+@pytest.mark.parametrize("lost", ["both CSVs", "states.csv"])
+def test_a_progress_file_without_its_rows_keeps_its_bisection(tmp_path, capsys, monkeypatch,
+                                                              lost):
+    """A progress file past its bisection brought to another directory without the CSVs (or
+    with states.csv lost): the jamming point is taken from the file, the states are redone
+    from it, no bisection trial is made again, and the rows are an uninterrupted run's."""
+    args = ["--sizes", "32", "--seeds", "1", "--dphi-min", "1e-3", "--dphi-max", "1e-1",
+            "--per-decade", "1", "--quiet"]
+    calls = []
+    real_relax = J.relax
+
+    def counting(*a, **k):
+        calls.append(1)
+        return real_relax(*a, **k)
+
+    monkeypatch.setattr(J, "relax", counting)
+    whole = tmp_path / "whole"
+    assert J.main(args + ["--out", str(whole)]) == 0
+    trials = int(_rows(whole / "jamming.csv")[0]["n_trials"])
+    stop = 1 + trials + 2
+
+    def interrupted(*a, **k):
+        if len(calls) == stop:
+            raise KeyboardInterrupt
+        return counting(*a, **k)
+
+    calls.clear()
+    monkeypatch.setattr(J, "relax", interrupted)
+    first = tmp_path / "first"
+    with pytest.raises(KeyboardInterrupt):
+        J.main(args + ["--out", str(first)])
+    moved = tmp_path / "moved"
+    (moved / "progress").mkdir(parents=True)
+    J.progress_path(first, 32, 1).rename(J.progress_path(moved, 32, 1))
+    if lost == "states.csv":
+        (first / "jamming.csv").rename(moved / "jamming.csv")
+    calls.clear()
+    monkeypatch.setattr(J, "relax", counting)
+    capsys.readouterr()
+    assert J.main(args + ["--out", str(moved)]) == 0
+    err = capsys.readouterr().err
+    assert "bisection is kept" in err, err
+    assert ("jamming point is taken from the progress file" in err) == (lost == "both CSVs")
+    assert len(calls) == 3, "the bisection was made again"
+    for name in ("jamming.csv", "states.csv"):
+        assert _physics(_rows(moved / name)) == _physics(_rows(whole / name)), name
+
+
 def test_a_progress_file_of_other_settings_is_refused(tmp_path, capsys):
     out = tmp_path / "jam"
     grid = J.dphi_grid(1e-3, 1e-1, 1)
