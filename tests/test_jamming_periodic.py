@@ -274,47 +274,58 @@ def _physics(rows):
     return [{k: v for k, v in r.items() if k not in ("seconds", "cpu_seconds")} for r in rows]
 
 
+_RESUME_ARGS = ["--sizes", "32", "--seeds", "1", "--dphi-min", "1e-3", "--dphi-max", "1e-1",
+                "--per-decade", "1", "--quiet"]
+
+
+class _Relaxations:
+    """Counts J.relax calls, and raises KeyboardInterrupt at call ``stop`` (a kill)."""
+
+    def __init__(self, monkeypatch):
+        self.calls, self.stop, self._relax = 0, None, J.relax
+        monkeypatch.setattr(J, "relax", self)
+
+    def __call__(self, *a, **k):
+        if self.stop is not None and self.calls + 1 == self.stop:
+            raise KeyboardInterrupt
+        self.calls += 1
+        return self._relax(*a, **k)
+
+
+def _whole_and_killed(tmp_path, relax, stop_in_states=None, stop_in_bisection=None):
+    """An uninterrupted run in tmp_path/whole and one killed at the given relaxation in
+    tmp_path/killed: (whole, killed, trials, relaxations of the whole run)."""
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    assert J.main(_RESUME_ARGS + ["--out", str(whole)]) == 0
+    total = relax.calls
+    trials = int(_rows(whole / "jamming.csv")[0]["n_trials"])
+    assert total == 1 + trials + 3
+    relax.calls = 0
+    # the quench, then the trials, then the states: the call after the ones to keep raises
+    relax.stop = (1 + trials // 2 if stop_in_bisection else 1 + trials + stop_in_states) + 1
+    with pytest.raises(KeyboardInterrupt):
+        J.main(_RESUME_ARGS + ["--out", str(killed)])
+    relax.stop = None
+    return whole, killed, trials, total
+
+
 @pytest.mark.parametrize("stop_at", ["bisection", "states"])
 def test_an_interrupted_seed_resumes_where_it_stopped(tmp_path, capsys, monkeypatch, stop_at):
     """Killed in the middle of its bisection or of its states, an (N, seed) resumes from its
     progress file: the trials and states already made are not made again, and every row is
     the uninterrupted run's but the seconds."""
-    args = ["--sizes", "32", "--seeds", "1", "--dphi-min", "1e-3", "--dphi-max", "1e-1",
-            "--per-decade", "1", "--quiet"]
-    calls = []
-    real_relax = J.relax
-
-    def counting(*a, **k):
-        calls.append(1)
-        return real_relax(*a, **k)
-
-    monkeypatch.setattr(J, "relax", counting)
-    whole = tmp_path / "whole"
-    assert J.main(args + ["--out", str(whole)]) == 0
-    total = len(calls)
-    trials = int(_rows(whole / "jamming.csv")[0]["n_trials"])
-    assert total == 1 + trials + 3
-    stop = 1 + trials // 2 if stop_at == "bisection" else 1 + trials + 2
-
-    def interrupted(*a, **k):
-        if len(calls) == stop:
-            raise KeyboardInterrupt
-        return counting(*a, **k)
-
-    calls.clear()
-    monkeypatch.setattr(J, "relax", interrupted)
-    out = tmp_path / "resumed"
-    with pytest.raises(KeyboardInterrupt):
-        J.main(args + ["--out", str(out)])
+    relax = _Relaxations(monkeypatch)
+    whole, out, trials, total = _whole_and_killed(
+        tmp_path, relax, stop_in_states=2 if stop_at == "states" else None,
+        stop_in_bisection=stop_at == "bisection")
     assert J.progress_path(out, 32, 1).exists()
     assert len(J.read_csv(out / "jamming.csv")) == (1 if stop_at == "states" else 0)
-    monkeypatch.setattr(J, "relax", counting)
     capsys.readouterr()
-    assert J.main(args + ["--out", str(out)]) == 0
+    assert J.main(_RESUME_ARGS + ["--out", str(out)]) == 0
     said = capsys.readouterr().out
     assert (f"after {trials // 2} bisection trials" if stop_at == "bisection"
             else "after 2 of 3 states") in said, said
-    assert len(calls) == total, "a trial or state was made twice"
+    assert relax.calls == total, "a trial or state was made twice"
     assert not J.progress_path(out, 32, 1).exists()
     for name in ("jamming.csv", "states.csv"):
         assert _physics(_rows(out / name)) == _physics(_rows(whole / name)), name
@@ -326,44 +337,20 @@ def test_a_progress_file_without_its_rows_keeps_its_bisection(tmp_path, capsys, 
     """A progress file past its bisection brought to another directory without the CSVs (or
     with states.csv lost): the jamming point is taken from the file, the states are redone
     from it, no bisection trial is made again, and the rows are an uninterrupted run's."""
-    args = ["--sizes", "32", "--seeds", "1", "--dphi-min", "1e-3", "--dphi-max", "1e-1",
-            "--per-decade", "1", "--quiet"]
-    calls = []
-    real_relax = J.relax
-
-    def counting(*a, **k):
-        calls.append(1)
-        return real_relax(*a, **k)
-
-    monkeypatch.setattr(J, "relax", counting)
-    whole = tmp_path / "whole"
-    assert J.main(args + ["--out", str(whole)]) == 0
-    trials = int(_rows(whole / "jamming.csv")[0]["n_trials"])
-    stop = 1 + trials + 2
-
-    def interrupted(*a, **k):
-        if len(calls) == stop:
-            raise KeyboardInterrupt
-        return counting(*a, **k)
-
-    calls.clear()
-    monkeypatch.setattr(J, "relax", interrupted)
-    first = tmp_path / "first"
-    with pytest.raises(KeyboardInterrupt):
-        J.main(args + ["--out", str(first)])
+    relax = _Relaxations(monkeypatch)
+    whole, killed, _, _ = _whole_and_killed(tmp_path, relax, stop_in_states=2)
     moved = tmp_path / "moved"
     (moved / "progress").mkdir(parents=True)
-    J.progress_path(first, 32, 1).rename(J.progress_path(moved, 32, 1))
+    J.progress_path(killed, 32, 1).rename(J.progress_path(moved, 32, 1))
     if lost == "states.csv":
-        (first / "jamming.csv").rename(moved / "jamming.csv")
-    calls.clear()
-    monkeypatch.setattr(J, "relax", counting)
+        (killed / "jamming.csv").rename(moved / "jamming.csv")
+    relax.calls = 0
     capsys.readouterr()
-    assert J.main(args + ["--out", str(moved)]) == 0
+    assert J.main(_RESUME_ARGS + ["--out", str(moved)]) == 0
     err = capsys.readouterr().err
     assert "bisection is kept" in err, err
     assert ("jamming point is taken from the progress file" in err) == (lost == "both CSVs")
-    assert len(calls) == 3, "the bisection was made again"
+    assert relax.calls == 3, "the bisection was made again"
     for name in ("jamming.csv", "states.csv"):
         assert _physics(_rows(moved / name)) == _physics(_rows(whole / name)), name
 
