@@ -1333,19 +1333,23 @@ def _progress_keys(out: Path) -> set:
     return keys
 
 
+def _saved_progress(path: Path) -> tuple:
+    """(SeedProgress, Resumed) of a progress file, under the settings it was made with."""
+    meta, _ = _read_progress(path, arrays=False)
+    progress = SeedProgress(path, meta["identity"])
+    return progress, progress.load()
+
+
 def _progress_jamming_row(path: Path) -> dict:
     """The jamming.csv row of the jamming point a progress file past its bisection holds."""
-    meta, _ = _read_progress(path, arrays=False)
-    return {k: str(v) for k, v in JammingPoint(**meta["jamming"]).row().items()}
+    return {k: str(v) for k, v in _saved_progress(path)[1].jp.row().items()}
 
 
 def _rewind_to_jamming_point(path: Path) -> None:
     """Make a progress file past its bisection hold no state done: the next state starts from
     its jamming point, as it did the first time."""
-    meta, arrays = _read_progress(path)
-    progress = SeedProgress(path, meta["identity"])
-    jp = JammingPoint(**meta["jamming"], x=arrays["x_j"], H=arrays["H_j"])
-    progress.save_states(jp, 0, jp.x, jp.H)
+    progress, saved = _saved_progress(path)
+    progress.save_states(saved.jp, 0, saved.jp.x, saved.jp.H)
 
 
 def _progress_stage(path: Path):
